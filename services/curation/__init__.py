@@ -1,0 +1,1 @@
+"""EgoSteer curation service."""

@@ -1,0 +1,1 @@
+"""EgoSteer trainer service."""
