@@ -1,0 +1,104 @@
+"""The DiT action expert: denoises a chunk of h = 32 48-D actions while reading the backbone's cache.
+
+Layer ``l`` attends jointly to its own tokens and to backbone layer ``2l``'s keys/values through
+learned ``d_head x d_head`` projections (:class:`~services.policy.model.layers.JointAttention`). The
+flow timestep is embedded sinusoidally, passed through a two-layer MLP, and injected with AdaLN-Zero
+(DiT): every block starts as the identity. The timestep is *per token*, because with training-time
+RTC the committed prefix is clean (eta = 1) while the suffix is noisy. Expert tokens sit at MRoPE
+positions that continue after the backbone prompt (interleaved MRoPE, text-like t = h = w).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from services.policy.model.backbone import BackboneOutput
+from services.policy.model.config import EgoSteerConfig
+from services.policy.model.layers import ExpertRotary, JointAttention, SwiGLU, sinusoidal_embedding, text_positions
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale) + shift
+
+
+class DiTBlock(nn.Module):
+    """AdaLN-Zero transformer block with joint attention to one backbone layer."""
+
+    def __init__(self, hidden: int, intermediate: int, num_heads: int, head_dim: int, n_kv: int, eps: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.attn = JointAttention(hidden, num_heads, head_dim, n_kv, eps)
+        self.norm2 = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.mlp = SwiGLU(hidden, intermediate)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 6 * hidden))
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        c: torch.Tensor,
+        rope: tuple[torch.Tensor, torch.Tensor],
+        bk: torch.Tensor,
+        bv: torch.Tensor,
+        key_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        sh1, sc1, g1, sh2, sc2, g2 = self.adaLN_modulation(c).chunk(6, dim=-1)
+        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1), rope, bk, bv, key_mask)
+        x = x + g2 * self.mlp(modulate(self.norm2(x), sh2, sc2))
+        return x
+
+
+class ActionExpert(nn.Module):
+    def __init__(self, config: EgoSteerConfig, qwen_text_config) -> None:
+        super().__init__()
+        ex, b = config.action_expert, config.backbone
+        self.cfg = ex
+        self.time_scale = config.flow.time_embed_scale
+        self.layer_map = ex.backbone_layers()  # f(l) = 2l
+        D = ex.hidden_size
+        self.action_in = nn.Linear(config.inputs.action_dim, D)
+        self.time_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
+        self.blocks = nn.ModuleList(
+            DiTBlock(D, ex.intermediate_size, ex.num_heads, ex.head_dim, b.num_key_value_heads, ex.rms_norm_eps)
+            for _ in range(ex.num_layers)
+        )
+        self.final_norm = nn.LayerNorm(D, elementwise_affine=False, eps=1e-6)
+        self.final_modulation = nn.Sequential(nn.SiLU(), nn.Linear(D, 2 * D))
+        self.action_out = nn.Linear(D, config.inputs.action_dim)
+        self.rotary = ExpertRotary(qwen_text_config)
+        self.init_weights()
+
+    def init_weights(self) -> None:
+        """DiT initialisation: Xavier linears, then zero the AdaLN-Zero modulations and the output."""
+        if self.action_out.weight.device.type == "meta":
+            return
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        for m in self.time_mlp:
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=0.02)
+        for blk in self.blocks:
+            nn.init.zeros_(blk.adaLN_modulation[-1].weight)
+            nn.init.zeros_(blk.adaLN_modulation[-1].bias)
+            blk.attn.reset_backbone_projections()
+        nn.init.zeros_(self.final_modulation[-1].weight)
+        nn.init.zeros_(self.final_modulation[-1].bias)
+        nn.init.zeros_(self.action_out.weight)
+        nn.init.zeros_(self.action_out.bias)
+
+    def forward(self, noisy_actions: torch.Tensor, eta: torch.Tensor, kv: BackboneOutput) -> torch.Tensor:
+        """Velocity (B, h, 48) for noisy actions (B, h, 48) at per-token times eta (B, h) in [0, 1]."""
+        B, h, _ = noisy_actions.shape
+        if kv.batch_size != B:
+            raise ValueError(f"backbone batch {kv.batch_size} != action batch {B}")
+        dtype = self.action_in.weight.dtype
+        x = self.action_in(noisy_actions.to(dtype))
+        c = self.time_mlp(sinusoidal_embedding(eta * self.time_scale, x.shape[-1]).to(dtype))
+        rope = self.rotary(x, text_positions(kv.next_position, h))
+        for blk, layer in zip(self.blocks, self.layer_map):
+            x = blk(x, c, rope, kv.keys[layer], kv.values[layer], kv.key_mask)
+        shift, scale = self.final_modulation(c).chunk(2, dim=-1)
+        return self.action_out(modulate(self.final_norm(x), shift, scale))

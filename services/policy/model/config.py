@@ -1,0 +1,371 @@
+"""Dataclass configurations of the EgoSteer model, with a registry of named sizes.
+
+Why dataclasses and not transformers configs: the trainer, the policy server and the checkpoint all
+need one plain, JSON-serialisable description of the whole model (backbone, experts, flow, inputs),
+and the Qwen3-VL / DINOv3 configs are derived from it in one place (:meth:`BackboneConfig.qwen_config`).
+
+Named configurations (paper appendix C, DESIGN.md section 5):
+
+- ``egosteer-2b``: Qwen3-VL-2B backbone (28 text layers, hidden 2048, 8 KV heads of 128), a 14-layer
+  1024-wide DiT action expert reading backbone layer 2l, a 4-layer 1024-wide world model reading
+  backbone layer 7l, DINOv3 ViT-L/16 targets at 384x384 (24x24x1024, 144 queries).
+- ``egosteer-tiny``: the same structure small enough to train and serve on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from shared.layout import CHUNK_HORIZON, CONTROL_HZ, STATE_DIM
+
+#: Placeholder and control tokens the input pipeline needs in every tokenizer (Qwen's own names).
+SPECIAL_TOKENS: tuple[str, ...] = (
+    "<|endoftext|>",  # padding
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+    "<|proprio_pad|>",  # ours: one continuous proprio token per history frame
+)
+PAD_TOKEN = "<|endoftext|>"
+VIDEO_TOKEN = "<|video_pad|>"
+IMAGE_TOKEN = "<|image_pad|>"
+VISION_START_TOKEN = "<|vision_start|>"
+VISION_END_TOKEN = "<|vision_end|>"
+PROPRIO_TOKEN = "<|proprio_pad|>"
+
+
+@dataclass
+class InputConfig:
+    """What the model sees and how raw observations become tensors (shared by trainer and server)."""
+
+    cameras: tuple[str, ...] = ("head", "chest")
+    image_height: int = 384
+    image_width: int = 384
+    history_frames: int = 6  # image and proprio history, k
+    history_fps: float = 1.0  # 6 frames at 1 FPS: a 5 s window
+    source_fps: float = CONTROL_HZ  # rate of the episode frames the history is sampled from
+    chunk_horizon: int = CHUNK_HORIZON
+    action_dim: int = STATE_DIM
+    max_instruction_tokens: int = 128  # context budget for the instruction text
+    drop_camera: str | None = "chest"  # camera dropped with ``drop_camera_p`` in training
+    drop_camera_p: float = 0.5
+    color_jitter: float = 0.2  # brightness/contrast/saturation amplitude in training (0 = off)
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)  # Qwen3-VL image processor
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    chat_template: bool = True  # wrap the prompt in <|im_start|>user ... <|im_end|>
+
+
+@dataclass
+class BackboneConfig:
+    """Qwen3-VL sizes (text and vision tower) plus the proprio encoder."""
+
+    vocab_size: int = 151936
+    hidden_size: int = 2048
+    intermediate_size: int = 6144
+    num_hidden_layers: int = 28
+    num_attention_heads: int = 16
+    num_key_value_heads: int = 8
+    head_dim: int = 128
+    rope_theta: float = 5_000_000.0
+    mrope_section: tuple[int, int, int] = (24, 20, 20)
+    max_position_embeddings: int = 262144
+    rms_norm_eps: float = 1e-6
+    tie_word_embeddings: bool = True
+    # vision tower
+    vision_depth: int = 24
+    vision_hidden_size: int = 1024
+    vision_intermediate_size: int = 4096
+    vision_num_heads: int = 16
+    patch_size: int = 16
+    spatial_merge_size: int = 2
+    temporal_patch_size: int = 2
+    num_position_embeddings: int = 2304
+    deepstack_visual_indexes: tuple[int, ...] = (5, 11, 17)
+    # special token ids; resolved from the tokenizer for tiny configs (see tokenizer.py)
+    pad_token_id: int = 151643
+    image_token_id: int = 151655
+    video_token_id: int = 151656
+    vision_start_token_id: int = 151652
+    vision_end_token_id: int = 151653
+    proprio_token_id: int = 151669  # added to Qwen's tokenizer (first free id) when loading it
+    # proprio history encoder: 2-layer MLP, each frame masked by a learned token with this p
+    proprio_mask_p: float = 0.75
+    attn_implementation: str = "sdpa"
+
+    def qwen_config(self) -> Any:
+        """The transformers ``Qwen3VLConfig`` these numbers describe (no download)."""
+        from transformers import Qwen3VLConfig
+
+        text = dict(
+            vocab_size=self.vocab_size,
+            hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size,
+            num_hidden_layers=self.num_hidden_layers,
+            num_attention_heads=self.num_attention_heads,
+            num_key_value_heads=self.num_key_value_heads,
+            head_dim=self.head_dim,
+            max_position_embeddings=self.max_position_embeddings,
+            rms_norm_eps=self.rms_norm_eps,
+            pad_token_id=self.pad_token_id,
+            rope_parameters=dict(
+                rope_type="default",
+                rope_theta=self.rope_theta,
+                mrope_section=list(self.mrope_section),
+                mrope_interleaved=True,
+            ),
+            tie_word_embeddings=self.tie_word_embeddings,
+        )
+        vision = dict(
+            depth=self.vision_depth,
+            hidden_size=self.vision_hidden_size,
+            intermediate_size=self.vision_intermediate_size,
+            num_heads=self.vision_num_heads,
+            patch_size=self.patch_size,
+            spatial_merge_size=self.spatial_merge_size,
+            temporal_patch_size=self.temporal_patch_size,
+            out_hidden_size=self.hidden_size,
+            num_position_embeddings=self.num_position_embeddings,
+            deepstack_visual_indexes=list(self.deepstack_visual_indexes),
+        )
+        cfg = Qwen3VLConfig(
+            text_config=text,
+            vision_config=vision,
+            image_token_id=self.image_token_id,
+            video_token_id=self.video_token_id,
+            vision_start_token_id=self.vision_start_token_id,
+            vision_end_token_id=self.vision_end_token_id,
+            tie_word_embeddings=self.tie_word_embeddings,
+        )
+        cfg._attn_implementation = self.attn_implementation
+        cfg.text_config._attn_implementation = self.attn_implementation
+        cfg.vision_config._attn_implementation = self.attn_implementation
+        return cfg
+
+
+@dataclass
+class ExpertConfig:
+    """One expert transformer that reads the backbone's KV cache (action expert or world model).
+
+    Layer ``l`` attends to backbone layer ``layer_stride * l`` (2l for the action expert, 7l for the
+    world model), through learned ``head_dim x head_dim`` projections of its keys and values.
+    """
+
+    num_layers: int = 14
+    hidden_size: int = 1024
+    intermediate_size: int = 2816
+    num_heads: int = 8
+    head_dim: int = 128
+    layer_stride: int = 2
+    rms_norm_eps: float = 1e-6
+
+    def backbone_layers(self) -> list[int]:
+        return [self.layer_stride * i for i in range(self.num_layers)]
+
+
+@dataclass
+class WorldModelConfig:
+    """Training-only world-model expert and its DINOv3 teacher (paper appendix C)."""
+
+    enabled: bool = True
+    expert: ExpertConfig = field(
+        default_factory=lambda: ExpertConfig(
+            num_layers=4, hidden_size=1024, intermediate_size=4096, num_heads=8, head_dim=128, layer_stride=7
+        )
+    )
+    motion_dim: int = 16  # flattened 4x4 relative camera motion
+    teacher_image_size: int = 384
+    teacher_patch_size: int = 16
+    teacher_hidden_size: int = 1024  # C_DINO
+    # transformers DINOv3ViTConfig fields for a randomly initialised teacher (tests); None = ViT-L/16
+    teacher_config: dict[str, Any] | None = None
+    loss_weight: float = 1.0
+    # "paper": eq. (wm_loss), squared L2 over channels, mean over positions; "mean": mean over all
+    loss_reduction: str = "paper"
+
+    @property
+    def grid(self) -> int:
+        """Side of the DINOv3 patch grid (24 for ViT-L/16 at 384)."""
+        return self.teacher_image_size // self.teacher_patch_size
+
+    @property
+    def num_queries(self) -> int:
+        """L_z = (H_v / 2) * (W_v / 2): the 2x2-merged grid (144 for the paper)."""
+        return (self.grid // 2) ** 2
+
+
+@dataclass
+class FlowConfig:
+    """Flow matching with training-time real-time chunking (RTC)."""
+
+    beta_alpha: float = 1.5
+    beta_beta: float = 1.0
+    time_s: float = 0.999  # eta ~ Beta((s - eta) / s; 1.5, 1): never exactly clean
+    num_noise_samples: int = 4  # eta draws per sample, sharing one backbone pass
+    train_max_delay: int = 0  # d ~ U{0..train_max_delay}; 0 in pre-training, 5 in post-training
+    num_inference_steps: int = 10
+    time_embed_scale: float = 1000.0  # eta in [0, 1] scaled before the sinusoidal embedding
+    deploy_delay: int = 4
+    deploy_keep_steps: int = 12  # of 32 predicted steps, keep 12: 4 prefix + 8 executed
+
+
+@dataclass
+class EgoSteerConfig:
+    name: str = "egosteer-2b"
+    inputs: InputConfig = field(default_factory=InputConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    action_expert: ExpertConfig = field(default_factory=ExpertConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    vlm_loss_weight: float = 0.05
+
+    def validate(self) -> "EgoSteerConfig":
+        """Fail early on sizes that cannot fit together (the joint attention pairs heads with KV heads)."""
+        b = self.backbone
+        for label, ex in (("action_expert", self.action_expert), ("world_model", self.world_model.expert)):
+            if ex.head_dim != b.head_dim:
+                raise ValueError(f"{label}.head_dim {ex.head_dim} != backbone head_dim {b.head_dim}")
+            if ex.num_heads % b.num_key_value_heads:
+                raise ValueError(f"{label}.num_heads {ex.num_heads} not a multiple of backbone KV heads")
+            if ex.num_heads * ex.head_dim != ex.hidden_size:
+                raise ValueError(f"{label}: num_heads * head_dim must equal hidden_size")
+            last = ex.backbone_layers()[-1]
+            if last >= b.num_hidden_layers:
+                raise ValueError(f"{label} reads backbone layer {last} but it has {b.num_hidden_layers}")
+            if ex.head_dim // 2 != sum(b.mrope_section):
+                raise ValueError("mrope_section must sum to head_dim / 2")
+        i = self.inputs
+        unit = b.patch_size * b.spatial_merge_size
+        if i.image_height % unit or i.image_width % unit:
+            raise ValueError(f"image size must be a multiple of patch*merge = {unit}")
+        if i.drop_camera is not None and i.drop_camera not in i.cameras:
+            raise ValueError(f"drop_camera {i.drop_camera!r} is not one of {i.cameras}")
+        if not 0 <= self.flow.train_max_delay < i.chunk_horizon:
+            raise ValueError("train_max_delay must be in [0, chunk_horizon)")
+        if self.world_model.grid % 2:
+            raise ValueError("DINOv3 grid must be even (2x2 upsampling)")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EgoSteerConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a config from another version)."""
+        return _from_dict(cls, d).validate()
+
+
+def _from_dict(tp: type, d: dict[str, Any]) -> Any:
+    names = {f.name: f for f in dataclasses.fields(tp)}
+    unknown = set(d) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {tp.__name__} fields: {sorted(unknown)}")
+    kwargs = {}
+    hints = {
+        "inputs": InputConfig,
+        "backbone": BackboneConfig,
+        "action_expert": ExpertConfig,
+        "world_model": WorldModelConfig,
+        "flow": FlowConfig,
+        "expert": ExpertConfig,
+    }
+    for k, v in d.items():
+        if k in hints and isinstance(v, dict):
+            v = _from_dict(hints[k], v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[k] = v
+    return tp(**kwargs)
+
+
+def _egosteer_2b() -> EgoSteerConfig:
+    return EgoSteerConfig(name="egosteer-2b")
+
+
+def _egosteer_tiny() -> EgoSteerConfig:
+    """Same structure, CPU sized: 4 backbone layers, 2-layer experts, 64x64 images, 4-frame history."""
+    from services.policy.model.tokenizer import TINY_VOCAB_SIZE, special_token_ids_tiny
+
+    ids = special_token_ids_tiny()
+    return EgoSteerConfig(
+        name="egosteer-tiny",
+        inputs=InputConfig(
+            image_height=64,
+            image_width=64,
+            history_frames=4,
+            max_instruction_tokens=48,
+        ),
+        backbone=BackboneConfig(
+            vocab_size=TINY_VOCAB_SIZE,
+            hidden_size=128,
+            intermediate_size=256,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=32,
+            rope_theta=10000.0,
+            mrope_section=(6, 5, 5),
+            max_position_embeddings=4096,
+            vision_depth=2,
+            vision_hidden_size=64,
+            vision_intermediate_size=128,
+            vision_num_heads=2,
+            patch_size=8,
+            num_position_embeddings=64,
+            deepstack_visual_indexes=(0,),
+            pad_token_id=ids[PAD_TOKEN],
+            image_token_id=ids[IMAGE_TOKEN],
+            video_token_id=ids[VIDEO_TOKEN],
+            vision_start_token_id=ids[VISION_START_TOKEN],
+            vision_end_token_id=ids[VISION_END_TOKEN],
+            proprio_token_id=ids[PROPRIO_TOKEN],
+        ),
+        action_expert=ExpertConfig(
+            num_layers=2, hidden_size=64, intermediate_size=128, num_heads=2, head_dim=32, layer_stride=2
+        ),
+        world_model=WorldModelConfig(
+            expert=ExpertConfig(
+                num_layers=2, hidden_size=64, intermediate_size=128, num_heads=2, head_dim=32, layer_stride=3
+            ),
+            teacher_image_size=64,
+            teacher_patch_size=8,
+            teacher_hidden_size=32,
+            teacher_config=dict(
+                hidden_size=32,
+                intermediate_size=64,
+                num_hidden_layers=1,
+                num_attention_heads=2,
+                patch_size=8,
+                image_size=64,
+                num_register_tokens=4,
+            ),
+        ),
+        flow=FlowConfig(num_inference_steps=10),
+    )
+
+
+CONFIGS = {
+    "egosteer-2b": _egosteer_2b,
+    "egosteer-tiny": _egosteer_tiny,
+}
+
+
+def get_config(name: str, **overrides: Any) -> EgoSteerConfig:
+    """A fresh copy of a named configuration; ``overrides`` replace top-level sections or fields."""
+    if name not in CONFIGS:
+        raise KeyError(f"unknown config {name!r}; known: {sorted(CONFIGS)}")
+    cfg = CONFIGS[name]()
+    for k, v in overrides.items():
+        if not hasattr(cfg, k):
+            raise KeyError(f"EgoSteerConfig has no field {k!r}")
+        setattr(cfg, k, copy.deepcopy(v))
+    return cfg.validate()
+
+
+def list_configs() -> list[str]:
+    return sorted(CONFIGS)

@@ -1,0 +1,107 @@
+"""Flow matching with training-time real-time chunking (paper section 5 and appendix C).
+
+Convention (the paper's): eta = 0 is noise, eta = 1 is data, ``a_eta = (1 - eta) eps + eta a`` and
+the velocity target is ``a - eps``. The suffix timestep has density ``Beta((s - eta)/s; 1.5, 1)``
+with s = 0.999 (pi0's schedule, heavier on noisy times, never exactly clean). With training-time
+RTC the first ``d`` actions are the committed prefix: fed clean (eta = 1) and left out of the loss,
+so at deployment the model continues a prefix the robot is already executing.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from services.policy.model.config import FlowConfig
+
+
+def sample_eta(
+    shape: tuple[int, ...], cfg: FlowConfig, *, device=None, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """eta = s (1 - u), u ~ Beta(alpha, 1): for beta = 1 the inverse CDF is u = U^(1/alpha), exact."""
+    if cfg.beta_beta != 1.0:
+        u = torch.distributions.Beta(cfg.beta_alpha, cfg.beta_beta).sample(shape).to(device)
+    else:
+        u = torch.rand(shape, device=device, generator=generator).pow(1.0 / cfg.beta_alpha)
+    return cfg.time_s * (1.0 - u)
+
+
+def sample_delay(
+    batch: int, max_delay: int, *, device=None, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """d ~ U{0..max_delay} per sample (0 in pre-training)."""
+    if max_delay <= 0:
+        return torch.zeros(batch, dtype=torch.long, device=device)
+    return torch.randint(0, max_delay + 1, (batch,), device=device, generator=generator)
+
+
+def prefix_mask(delay: torch.Tensor, horizon: int) -> torch.Tensor:
+    """(B, h) True on the committed prefix positions i < d."""
+    return torch.arange(horizon, device=delay.device)[None, :] < delay[:, None]
+
+
+def rtc_noisy_inputs(
+    actions: torch.Tensor, noise: torch.Tensor, eta: torch.Tensor, delay: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Noisy chunk, per-token time and loss mask for one draw.
+
+    actions, noise: (B, h, A); eta: (B,) suffix time; delay: (B,). Returns x (B, h, A) with the
+    prefix exactly clean, eta_tok (B, h) = 1 on the prefix, and the suffix mask (B, h).
+    """
+    pre = prefix_mask(delay, actions.shape[1])
+    eta_tok = torch.where(pre, torch.ones_like(eta)[:, None], eta[:, None].expand(-1, actions.shape[1]))
+    e = eta_tok[..., None]
+    x = (1.0 - e) * noise + e * actions
+    x = torch.where(pre[..., None], actions, x)
+    return x, eta_tok, ~pre
+
+
+def cfm_loss(
+    velocity: torch.Tensor,
+    actions: torch.Tensor,
+    noise: torch.Tensor,
+    suffix: torch.Tensor,
+    action_mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """L_CFM: mean squared error of the velocity against ``a - eps`` over suffix (and valid) steps."""
+    err = (velocity.float() - (actions.float() - noise.float())).pow(2).mean(-1)  # (B, h)
+    w = suffix.float()
+    if action_mask is not None:
+        w = w * action_mask.float()
+    return (err * w).sum() / w.sum().clamp_min(1.0)
+
+
+VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def euler_sample(
+    velocity_fn: VelocityFn,
+    noise: torch.Tensor,
+    prefix: torch.Tensor | None,
+    delay: int,
+    num_steps: int,
+) -> torch.Tensor:
+    """Integrate the flow from eta = 0 (noise) to 1 with ``num_steps`` Euler steps.
+
+    The first ``delay`` actions are the committed prefix (normalised relative actions): held clean at
+    eta = 1 at every step, so the returned chunk starts with exactly that prefix.
+    """
+    if num_steps < 1:
+        raise ValueError("num_steps must be >= 1")
+    B, h, _ = noise.shape
+    if not 0 <= delay < h:
+        raise ValueError(f"delay {delay} outside [0, {h})")
+    x = noise.clone()
+    pre = torch.zeros(B, h, dtype=torch.bool, device=noise.device)
+    if delay:
+        if prefix is None or prefix.shape[1] < delay:
+            raise ValueError(f"delay {delay} needs a prefix of at least {delay} actions")
+        pre[:, :delay] = True
+        x[:, :delay] = prefix[:, :delay].to(x.dtype)
+    dt = 1.0 / num_steps
+    for k in range(num_steps):
+        eta = torch.full((B, h), k * dt, dtype=x.dtype, device=x.device).masked_fill(pre, 1.0)
+        v = velocity_fn(x, eta)
+        x = torch.where(pre[..., None], x, x + dt * v.to(x.dtype))
+    return x

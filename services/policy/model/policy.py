@@ -1,0 +1,238 @@
+"""EgoSteer: backbone + action expert (+ training-only world model), loss and sampling.
+
+The trainer imports :func:`build_model`, :meth:`EgoSteerPolicy.compute_loss` and
+:meth:`EgoSteerPolicy.vlm_loss`; the policy server imports :meth:`EgoSteerPolicy.sample_actions`.
+Both feed batches made by :class:`~services.policy.model.preprocess.EgoSteerTransform`.
+
+Batch keys (B samples, L prompt tokens, n_cam cameras, k history frames, h = 32, P patches):
+
+=====================  =====================  ===============================================
+``input_ids``          (B, L) long            prompt with placeholders, right-padded
+``attention_mask``     (B, L) long            1 real token, 0 padding
+``mm_token_type_ids``  (B, L) long            0 text, 2 video
+``pixel_values``       (B, n_cam, P, D_p)     Qwen3-VL video patches per camera
+``camera_present``     (B, n_cam) bool        camera in the prompt (absent or dropped: False)
+``proprio``            (B, k, 48)             normalised state history (camera frame)
+``proprio_valid``      (B, k) bool, optional  False frames get the learned mask token
+``actions``            (B, h, 48)             normalised relative actions (training)
+``action_mask``        (B, h) bool, optional  valid steps (episode end padding: False)
+``delay``              (B,) long, optional    RTC delay; sampled U{0..train_max_delay} if absent
+``future_pixels``      (B, n_cam, 3, S, S)    teacher input of frame t+h-1 (world model)
+``wm_target``          (B, n_cam, HW, C)      precomputed DINOv3 features (instead of pixels)
+``camera_motion``      (B, n_cam, 16)         flattened relative camera motion
+``wm_camera_valid``    (B, n_cam) bool        cameras with a world-model target
+=====================  =====================  ===============================================
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from services.policy.model.action_expert import ActionExpert
+from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
+from services.policy.model.config import EgoSteerConfig, get_config
+from services.policy.model.flow import cfm_loss, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta
+from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
+
+BACKBONE_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "camera_present", "proprio")
+
+
+@dataclass
+class LossOutput:
+    loss: torch.Tensor  # L_CFM + w_WM L_WM (add 0.05 L_VLM from vlm_loss on co-training batches)
+    cfm: torch.Tensor
+    wm: torch.Tensor | None
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class SampleOutput:
+    actions: torch.Tensor  # (B, h, 48) normalised relative actions; [:, :delay] == the prefix
+    delay: int
+    timing_s: dict[str, float]  # backbone, denoise (seconds, synchronised on CUDA)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class EgoSteerPolicy(nn.Module):
+    def __init__(self, config: EgoSteerConfig) -> None:
+        super().__init__()
+        self.config = config.validate()
+        self.backbone = EgoSteerBackbone(config)
+        text_cfg = self.backbone.text_config
+        self.action_expert = ActionExpert(config, text_cfg)
+        self.world_model = WorldModelExpert(config, text_cfg) if config.world_model.enabled else None
+
+    # ------------------------------------------------------------------ shared
+    @property
+    def device(self) -> torch.device:
+        return self.backbone.proprio_mask_token.device
+
+    def encode(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> BackboneOutput:
+        """The backbone pass whose KV cache every expert (and every denoising step) reuses."""
+        missing = [k for k in BACKBONE_KEYS if k not in batch]
+        if missing:
+            raise KeyError(f"batch lacks {missing}")
+        return self.backbone(
+            **{k: batch[k] for k in BACKBONE_KEYS},
+            proprio_valid=batch.get("proprio_valid"),
+            generator=generator,
+        )
+
+    def parameter_counts(self) -> dict[str, int]:
+        n = lambda m: sum(p.numel() for p in m.parameters()) if m is not None else 0  # noqa: E731
+        return {
+            "backbone": n(self.backbone),
+            "backbone_vision": n(self.backbone.qwen.visual),
+            "action_expert": n(self.action_expert),
+            "world_model": n(self.world_model),
+        }
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(
+        self,
+        batch: dict[str, torch.Tensor],
+        *,
+        teacher: DinoTeacher | None = None,
+        generator: torch.Generator | None = None,
+    ) -> LossOutput:
+        """L_CFM (four eta per sample, RTC prefix out of the loss) + L_WM when targets are given.
+
+        World-model targets come from ``wm_target`` or, with a ``teacher``, from ``future_pixels``.
+        Dropout (proprio mask, and the chest camera in the transform) follows ``self.training``.
+        """
+        if "actions" not in batch:
+            raise KeyError("compute_loss needs 'actions'")
+        fcfg = self.config.flow
+        kv = self.encode(batch, generator)
+        actions = batch["actions"].to(self.device)
+        B, h, A = actions.shape
+        delay = batch.get("delay")
+        if delay is None:
+            delay = sample_delay(B, fcfg.train_max_delay, device=actions.device, generator=generator)
+        delay = delay.to(actions.device).long()
+        n = fcfg.num_noise_samples
+        kv_n = kv.repeat_interleave(n)
+        a_n = actions.repeat_interleave(n, dim=0)
+        d_n = delay.repeat_interleave(n, dim=0)
+        noise = torch.randn(a_n.shape, device=a_n.device, generator=generator, dtype=a_n.dtype)
+        eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
+        x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
+        v = self.action_expert(x, eta_tok, kv_n)
+        mask = batch.get("action_mask")
+        mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
+        l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n)
+
+        l_wm = None
+        if self.world_model is not None:
+            target = batch.get("wm_target")
+            if target is None and teacher is not None and "future_pixels" in batch:
+                fp = batch["future_pixels"]
+                feats = teacher(fp.reshape(-1, *fp.shape[2:]))
+                target = feats.reshape(fp.shape[0], fp.shape[1], *feats.shape[1:])
+            if target is not None:
+                if "camera_motion" not in batch:
+                    raise KeyError("world-model targets need 'camera_motion'")
+                valid = batch.get("wm_camera_valid")
+                pred = self.world_model(actions, batch["camera_motion"].to(self.device), kv, valid)
+                l_wm = world_model_loss(pred, target.to(pred.device), valid, self.config.world_model.loss_reduction)
+        total = l_cfm if l_wm is None else l_cfm + self.config.world_model.loss_weight * l_wm
+        metrics = {"loss/cfm": float(l_cfm.detach())}
+        if l_wm is not None:
+            metrics["loss/wm"] = float(l_wm.detach())
+        metrics["delay/mean"] = float(delay.float().mean())
+        return LossOutput(loss=total, cfm=l_cfm, wm=l_wm, metrics=metrics)
+
+    def vlm_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Next-token loss on a VLM co-training batch (``input_ids``, ``attention_mask``, ``labels``,
+        optional ``pixel_values``, ``image_grid_thw``, ``mm_token_type_ids``); weight it by
+        ``config.vlm_loss_weight`` (0.05)."""
+        return self.backbone.vlm_loss(
+            batch["input_ids"], batch["attention_mask"], batch["labels"],
+            batch.get("pixel_values"), batch.get("image_grid_thw"), batch.get("mm_token_type_ids"),
+        )
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        batch: dict[str, torch.Tensor],
+        *,
+        prefix: torch.Tensor | None = None,
+        delay: int = 0,
+        num_steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> SampleOutput:
+        """Euler-integrate a chunk conditioned on a committed prefix of ``delay`` normalised actions.
+
+        The backbone runs once; every denoising step reuses its KV cache. The world model is never
+        run here. ``delay`` beyond the trained maximum is refused (the model never saw it).
+        """
+        fcfg, h, A = self.config.flow, self.config.inputs.chunk_horizon, self.config.inputs.action_dim
+        max_d = max(fcfg.train_max_delay, 0)
+        if delay < 0 or delay > max_d:
+            raise ValueError(f"delay {delay} outside what this checkpoint was trained for [0, {max_d}]")
+        steps = num_steps or fcfg.num_inference_steps
+        dev = self.device
+        _sync(dev)
+        t0 = time.perf_counter()
+        kv = self.encode({k: v.to(dev) for k, v in batch.items() if isinstance(v, torch.Tensor)})
+        _sync(dev)
+        t1 = time.perf_counter()
+        B = kv.batch_size
+        dtype = self.action_expert.action_in.weight.dtype
+        if noise is None:
+            noise = torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
+        noise = noise.to(dev, torch.float32)
+        if prefix is not None:
+            prefix = prefix.to(dev, torch.float32)
+            if prefix.ndim == 2:
+                prefix = prefix[None].expand(B, -1, -1)
+
+        def velocity(x: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+            return self.action_expert(x.to(dtype), eta.to(dtype), kv).float()
+
+        out = euler_sample(velocity, noise, prefix, delay, steps)
+        _sync(dev)
+        t2 = time.perf_counter()
+        return SampleOutput(actions=out, delay=delay, timing_s={"backbone": t1 - t0, "denoise": t2 - t1})
+
+
+def build_model(
+    config: EgoSteerConfig | str,
+    *,
+    device: str | torch.device | None = None,
+    dtype: torch.dtype | None = None,
+    backbone_weights: str | None = None,
+    seed: int | None = None,
+) -> EgoSteerPolicy:
+    """Build a policy from a config or a registered name (``egosteer-2b``, ``egosteer-tiny``).
+
+    ``device="meta"`` builds with no memory (parameter counts, sharding plans). ``backbone_weights``
+    is a local Qwen3-VL directory; nothing is downloaded.
+    """
+    cfg = get_config(config) if isinstance(config, str) else config.validate()
+    if seed is not None:
+        torch.manual_seed(seed)
+    if device is not None and torch.device(device).type == "meta":
+        with torch.device("meta"):
+            model = EgoSteerPolicy(cfg)
+    else:
+        model = EgoSteerPolicy(cfg)
+        if device is not None:
+            model = model.to(device)
+    if backbone_weights is not None:
+        from services.policy.model.backbone import load_qwen_weights
+
+        load_qwen_weights(model.backbone, backbone_weights)
+    if dtype is not None:
+        model = model.to(dtype)
+    return model
