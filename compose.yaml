@@ -1,0 +1,61 @@
+# The EgoSteer stack. This file is the one stack definition: `docker compose up` runs it in
+# containers, and `egosteer up` runs the same services as local processes (services/launcher.py
+# reads this file and only rewrites the bus endpoints to loopback).
+#
+#   docker compose up                                  # full simulated stack
+#   docker compose up --scale curation-worker=4        # more curation workers
+#   docker compose --profile gpu up trainer            # GPU trainer (needs the NVIDIA runtime)
+#
+# x-egosteer (ignored by docker): local=false keeps a service out of `egosteer up` unless named
+# with --only; ready=alive makes the launcher wait for the service's liveliness token.
+name: egosteer
+
+x-image: &image
+  image: egosteer:latest
+  build:
+    context: .
+    dockerfile: docker/Dockerfile
+  restart: unless-stopped
+  init: true
+  stop_grace_period: 10s
+  ipc: "service:router"   # one IPC namespace so frames travel through shared memory
+
+x-bus-env: &bus-env
+  EGOSTEER_ZENOH_CONNECT: tcp/router:7447
+  EGOSTEER_ROBOT_ID: sim0
+  EGOSTEER_LOG: INFO
+
+x-health: &health
+  interval: 10s
+  timeout: 5s
+  retries: 3
+  start_period: 30s
+
+services:
+  router:
+    <<: *image
+    ipc: shareable
+    command: ["egosteer", "router"]
+    environment:
+      EGOSTEER_ZENOH_MODE: router
+      EGOSTEER_ZENOH_LISTEN: tcp/0.0.0.0:7447
+      EGOSTEER_ROBOT_ID: sim0
+    ports:
+      - "127.0.0.1:7447:7447"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1)"]
+    x-egosteer:
+      ready: port
+
+  monitor:
+    <<: *image
+    command: ["egosteer", "run", "monitor"]
+    environment:
+      <<: *bus-env
+    depends_on: [router]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "monitor"]
+    x-egosteer:
+      ready: alive

@@ -1,0 +1,28 @@
+"""Every runnable service by name: ``egosteer run NAME`` and the stack launcher resolve here.
+
+Entries are import paths so that starting one service never imports another's heavy deps.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+SERVICES: dict[str, str] = {
+    "router": "services.router.router:RouterService",
+    "monitor": "services.monitor.monitor:MonitorService",
+}
+
+
+def register(name: str, target: str) -> None:
+    SERVICES[name] = target
+
+
+def resolve(name: str) -> Any:
+    """The service class for ``name``; a clear error lists the valid names."""
+    try:
+        target = SERVICES[name]
+    except KeyError:
+        raise KeyError(f"unknown service {name!r}; valid services: {', '.join(sorted(SERVICES))}") from None
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
