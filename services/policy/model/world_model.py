@@ -162,10 +162,20 @@ class DinoTeacher(nn.Module):
             raise ValueError(f"teacher in {d} is hidden {cfg.hidden_size}/patch {cfg.patch_size}, config expects "
                              f"{wm.teacher_hidden_size}/{wm.teacher_patch_size}")
         vit = DINOv3ViTModel(cfg)
-        state = {}
+        raw: dict[str, torch.Tensor] = {}
         for f in files:
-            state.update(load_file(str(f)))
-        state = {k.removeprefix("model."): v for k, v in state.items()}
+            raw.update(load_file(str(f)))
+        expected = set(vit.state_dict())
+        state = {}
+        for k, v in raw.items():
+            # released files name the blocks ``layer.N``; transformers 5 nests them as ``model.layer.N``
+            for name in (k, f"model.{k}", k.removeprefix("model.")):
+                if name in expected:
+                    state[name] = v
+                    break
+        missing = sorted(expected - set(state))
+        if missing:
+            raise KeyError(f"{d} lacks {len(missing)} DINOv3 tensors, e.g. {missing[:3]}")
         vit.load_state_dict(state, strict=True)
         return cls(vit)
 
