@@ -6,53 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from policy_helpers import randomize_zero_init, raw_sample
 from services.policy.model import build_model, default_transform, get_config
 
 torch.set_num_threads(1)
-
-NEUTRAL_HAND = np.r_[0.0, 0.0, 0.5, 1, 0, 0, 0, 1, 0, np.linspace(0.02, 0.1, 15)]
-NEUTRAL_STATE = np.tile(NEUTRAL_HAND, 2)
-
-
-def raw_sample(
-    cfg,
-    rng: np.random.Generator,
-    cameras=("head", "chest"),
-    instruction: str = "pick up the cup",
-    training: bool = True,
-    raw_hw=(96, 128),
-) -> dict:
-    """One raw observation (and training targets) in the format EgoSteerTransform documents."""
-    k, h = cfg.inputs.history_frames, cfg.inputs.chunk_horizon
-    s = {
-        "images": {c: rng.integers(0, 255, (k, *raw_hw, 3), dtype=np.uint8) for c in cameras},
-        "intrinsics": {c: np.array([[100.0, 0, raw_hw[1] / 2], [0, 100.0, raw_hw[0] / 2], [0, 0, 1]]) for c in cameras},
-        "state_history": NEUTRAL_STATE + 0.01 * rng.normal(size=(k, 48)) * ~np.tile(_rot(), 2),
-        "T_cam_ref": np.eye(4),
-        "instruction": instruction,
-    }
-    if training:
-        drift = np.cumsum(0.002 * rng.normal(size=(h, 48)), axis=0) * ~np.tile(_rot(), 2)
-        s["actions"] = s["state_history"][-1] + drift
-        s["future_images"] = {c: rng.integers(0, 255, (*raw_hw, 3), dtype=np.uint8) for c in cameras}
-        s["camera_motion"] = {c: np.eye(4) for c in cameras}
-    return s
-
-
-def _rot() -> np.ndarray:
-    m = np.zeros(24, dtype=bool)
-    m[3:9] = True
-    return m
-
-
-def randomize_zero_init(model, std: float = 0.05, seed: int = 0) -> None:
-    """AdaLN-Zero and the output layer start at zero (experts are the identity); tests that need
-    every path live give those weights small random values."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if any(s in name for s in ("adaLN_modulation", "final_modulation", "action_out")):
-                p.copy_(torch.randn(p.shape, generator=g) * std)
 
 
 @pytest.fixture(scope="session")

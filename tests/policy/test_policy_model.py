@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import raw_sample, randomize_zero_init
+from policy_helpers import raw_sample, randomize_zero_init
 from services.policy.model import DinoTeacher, build_model, get_config
 from services.policy.model.flow import cfm_loss, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta
 

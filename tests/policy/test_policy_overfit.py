@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from conftest import raw_sample
+from policy_helpers import raw_sample
 from services.policy.model import EgoSteerTransform, build_model, compute_norm_stats, get_config
 from services.policy.model.tokenizer import train_tiny_tokenizer
 from shared.layout import to_relative

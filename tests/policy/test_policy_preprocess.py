@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import NEUTRAL_STATE, raw_sample
+from policy_helpers import NEUTRAL_STATE, raw_sample
 from services.policy.model import (
     EgoSteerTransform,
     InputError,
