@@ -56,6 +56,8 @@ class ArraySpec:
                 raise ArrayError("shape", f"not an array: {e}") from None
             if arr.dtype == object:
                 raise ArrayError("shape", "ragged or non-numeric array")
+        if arr.size == 0 and arr.ndim == 1 and len(self.shape) > 1 and all(s is not None for s in self.shape[1:]):
+            arr = arr.reshape((0, *self.shape[1:]))  # JSON/lists lose the shape of an empty array
         want = np.dtype(self.dtype)
         if arr.dtype != want:
             if arr.dtype.kind not in "biuf" or (want.kind in "iu" and arr.dtype.kind == "f"):

@@ -22,6 +22,7 @@ from shared.schemas import SCHEMAS, CameraFrameMeta, Message, ServiceStatus
 from shared.service import Service
 
 WINDOW_S = 5.0
+TEXT_MAX_BYTES = 8192
 
 
 @dataclass
@@ -87,13 +88,16 @@ class BusMonitor:
             return "frame:" + meta.encoding, (arr, meta), meta.stamp_ns
         spec = spec_for(key)
         if spec is not None and spec.schema is None and spec.kind == "msg":
+            if len(payload) > TEXT_MAX_BYTES:
+                raise codec.DecodeError("oversize", f"{len(payload)} bytes of text")
             try:
                 return "text", payload.decode("utf-8"), None
             except UnicodeDecodeError:
                 raise codec.DecodeError("encoding", "not utf-8") from None
-        msg = codec.decode_any(payload, SCHEMAS)
-        if spec is not None and spec.schema is not None and spec.kind == "msg" and type(msg) is not spec.schema:
-            raise codec.DecodeError("schema_tag", f"{type(msg).__name__} on a {spec.schema.__name__} topic")
+        if spec is not None and spec.schema is not None and spec.kind == "msg":
+            msg = codec.decode(payload, spec.schema)  # the topic's own schema and size limit
+        else:
+            msg = codec.decode_any(payload, SCHEMAS)
         return type(msg).__name__, msg, msg.stamp_ns
 
     def _on_sample(self, sample: Any) -> None:

@@ -226,12 +226,19 @@ class Node:
 
     def rpc(self, key: str, method: str, params: dict[str, Any] | None = None, timeout: float = 5.0) -> RpcReply:
         """Call a queryable; raises TimeoutError when nobody answers."""
-        req = RpcRequest(method=method, params=params or {})
-        replies = self.session.get(key, payload=codec.encode(req), timeout=timeout)
-        for reply in replies:
-            if reply.ok is not None:
-                return codec.decode(reply.ok.payload.to_bytes(), RpcReply)
-            raise RuntimeError(f"rpc {key}.{method}: error reply {reply.err.payload.to_bytes()[:200]!r}")
+        payload = codec.encode(RpcRequest(method=method, params=params or {}))
+        deadline = time.monotonic() + timeout
+        # A get with no matching queryable returns at once (e.g. the service is still starting or
+        # its declaration has not propagated yet), so retry until the deadline.
+        while True:
+            remaining = deadline - time.monotonic()
+            for reply in self.session.get(key, payload=payload, timeout=max(remaining, 0.05)):
+                if reply.ok is not None:
+                    return codec.decode(reply.ok.payload.to_bytes(), RpcReply)
+                raise RuntimeError(f"rpc {key}.{method}: error reply {reply.err.payload.to_bytes()[:200]!r}")
+            if time.monotonic() + 0.05 >= deadline:
+                break
+            time.sleep(0.05)
         raise TimeoutError(f"no service answered {key} ({method}) within {timeout:.1f}s")
 
     # ------------------------------------------------------------------ liveliness

@@ -1,0 +1,79 @@
+"""Pub/sub, frames over shared memory, queryables and liveliness across real processes and a real router."""
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.schemas import JointState
+
+pytestmark = pytest.mark.bus
+PEER = Path(__file__).with_name("peer.py")
+
+
+def start_peer(role, router, robot_id, n=50):
+    p = subprocess.Popen([sys.executable, str(PEER), role, router, robot_id, str(n)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "READY"
+    return p
+
+
+def test_pubsub_across_processes(node, router, robot_id):
+    got, done = [], threading.Event()
+
+    def cb(msg: JointState):
+        got.append(msg)
+        if len(got) == 50:
+            done.set()
+
+    node.subscribe(node.topics.joint_state, JointState, cb)
+    p = start_peer("pub", router, robot_id)
+    assert done.wait(10), f"received {len(got)} of 50"
+    p.wait(10)
+    assert [m.seq for m in got] == list(range(50))
+    assert all(np.all(m.position == m.seq) for m in got)
+    assert node.rejects.total == 0
+
+
+def test_frames_across_processes(node, router, robot_id):
+    got, done = [], threading.Event()
+
+    def cb(arr, meta, key):
+        got.append((meta.seq, int(arr[0, 0, 0]), arr.shape))
+        if len(got) == 20:
+            done.set()
+
+    node.subscribe_frames(node.topics.camera_rgb("head"), cb)
+    p = start_peer("frames", router, robot_id, 20)
+    assert done.wait(10), f"received {len(got)} of 20"
+    p.wait(10)
+    assert got == [(i, i, (48, 64, 3)) for i in range(20)]
+
+
+def test_queryable_across_processes(node, router, robot_id):
+    p = start_peer("rpc", router, robot_id)
+    try:
+        reply = node.rpc(node.topics.rpc("peer"), "hello", {"x": 1})
+        assert reply.ok and reply.result == {"method": "hello", "echo": {"x": 1}}
+        with pytest.raises(TimeoutError):
+            node.rpc(node.topics.rpc("nobody"), "status", timeout=0.5)
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_liveliness_appears_and_vanishes_on_kill(node, router, robot_id):
+    assert node.alive_services(timeout=0.5) == []
+    p = start_peer("alive", router, robot_id)
+    assert node.wait_for(["peer"], timeout=5) == []
+    assert ("peer", "peer-alive") in node.alive_services()
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    t0 = time.monotonic()
+    while ("peer", "peer-alive") in node.alive_services(timeout=0.3):
+        assert time.monotonic() - t0 < 3.0, "token of a killed peer should vanish within the lease"
+        time.sleep(0.05)

@@ -1,0 +1,83 @@
+"""`egosteer up`: start, announce, monitor, clean shutdown, and a clear failure when a service dies."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from services.launcher import ServiceDied, make_stack, select, load_stack
+
+pytestmark = pytest.mark.bus
+
+
+def free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_only_pulls_in_dependencies(repo_root):
+    services = load_stack(repo_root / "compose.yaml")
+    chosen = select(services, ["monitor"], None)
+    assert list(chosen) == ["router", "monitor"]
+    with pytest.raises(ValueError, match="unknown service"):
+        select(services, ["nope"], None)
+
+
+def test_up_monitor_once_and_sigterm(repo_root, tmp_path):
+    port = free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--only", "router,monitor", "--port", str(port),
+                          "--logs", str(tmp_path)], cwd=repo_root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in p.stdout:
+            lines.append(line)
+            if "stack running" in line:
+                break
+        assert any("monitor is alive" in line for line in lines), "".join(lines)
+        out = subprocess.run([sys.executable, "-m", "services.cli", "monitor", "--once", "--window", "2.5"],
+                             cwd=repo_root, env=dict(env, EGOSTEER_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}"),
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        services = out.stdout.split("TOPICS")[0]
+        assert "router" in services and "monitor" in services and "alive" in services
+        assert "status/monitor/" in out.stdout
+    finally:
+        p.send_signal(signal.SIGTERM)
+        rest = p.communicate(timeout=30)[0]
+    assert p.returncode == 0, rest
+    assert (tmp_path / "router.log").exists() and (tmp_path / "monitor.log").exists()
+    assert "monitor stopped" in (tmp_path / "monitor.log").read_text()
+
+
+def test_dead_service_stops_the_stack_with_a_clear_message(repo_root, tmp_path):
+    compose = {
+        "services": {
+            "router": {"command": ["egosteer", "router"], "environment": {"EGOSTEER_ZENOH_MODE": "router"}},
+            "crasher": {"command": ["egosteer", "run", "no-such-service"], "depends_on": ["router"],
+                        "environment": {"EGOSTEER_ZENOH_CONNECT": "tcp/router:7447"}, "x-egosteer": {"ready": "none"}},
+        }
+    }
+    path = tmp_path / "compose.yaml"
+    path.write_text(yaml.safe_dump(compose))
+    stack = make_stack(compose=path, port=free_port(), log_dir=tmp_path / "logs")
+    messages = []
+    stack.start(messages.append)
+    try:
+        deadline = time.monotonic() + 30
+        with pytest.raises(ServiceDied) as e:
+            while time.monotonic() < deadline:
+                stack.check()
+                time.sleep(0.1)
+        assert e.value.name == "crasher" and e.value.rc == 2
+        assert "unknown service 'no-such-service'" in str(e.value)
+    finally:
+        stack.stop()
+    assert all(p.popen.poll() is not None for p in stack.procs)
