@@ -143,6 +143,19 @@ def relative_camera_motion(T_c_w_t: NDArray, T_c_w_future: NDArray) -> NDArray:
     return np.asarray(T_c_w_t, dtype=np.float64) @ np.linalg.inv(np.asarray(T_c_w_future, dtype=np.float64))
 
 
+def scale_intrinsics(K: NDArray, raw_hw: tuple[int, int], new_hw: tuple[int, int]) -> NDArray:
+    """Intrinsics of an image resized from ``raw_hw`` to ``new_hw`` (both (height, width))."""
+    K2 = np.array(K, dtype=np.float64, copy=True)
+    K2[0, :] *= new_hw[1] / raw_hw[1]
+    K2[1, :] *= new_hw[0] / raw_hw[0]
+    return K2
+
+
+def resize_image(img: NDArray, height: int, width: int) -> NDArray:
+    """The resize the transform applies (area when shrinking), for callers that resize early."""
+    return _resize(_check_image(img, "image"), height, width)
+
+
 def patchify_video(frames: NDArray, patch: int, temporal: int, merge: int) -> NDArray:
     """(T, C, H, W) -> (T/t * H/p * W/p, C*t*p*p) in Qwen2/3-VL's patch order (2x2 merge blocks)."""
     T, C, H, W = frames.shape

@@ -1,0 +1,380 @@
+"""The policy's library core: observation buffers + one checkpoint -> action chunks. No bus here.
+
+:class:`PolicyRuntime` is what the policy server wraps and what in-process evaluation calls
+directly (DESIGN.md section 2: every service core runs without the bus). It keeps
+
+- per camera, the newest frame and a history sampled every ``frame_store_period_s`` (already
+  resized to the model's resolution, intrinsics rescaled to match), so the 1 FPS image history
+  can be read at inference time without holding seconds of raw video;
+- the 48-D states the requests carried, by control step, for the proprio history (a history frame
+  with no state gets the model's learned mask token, the same token training used for dropout);
+- the current instruction, validated against the checkpoint's context budget when it arrives.
+
+:meth:`PolicyRuntime.infer` turns an :class:`~services.policy.protocol.InferenceRequest` into an
+:class:`~shared.schemas.ActionChunk` or raises :class:`~services.policy.protocol.RequestError`.
+Every refusal is counted by cause; nothing is built from missing, stale or malformed inputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from services.policy.model import InputError, LoadedCheckpoint, load_checkpoint
+from services.policy.model.preprocess import resize_image, scale_intrinsics
+from services.policy.protocol import InferenceRequest, RequestError
+from shared.layout import STATE_DIM, to_relative
+from shared.schemas import ActionChunk, StageTiming
+
+log = logging.getLogger("egosteer.policy")
+
+
+@dataclass
+class _Frame:
+    t: float  # clock time it arrived (seconds)
+    image: np.ndarray  # (H, W, 3) uint8 at the model's resolution
+    K: np.ndarray  # intrinsics of ``image``
+    stamp_ns: int  # the publisher's stamp
+
+
+class FrameHistory:
+    """Newest frame plus frames stored at most every ``period_s`` for ``keep_s`` seconds."""
+
+    def __init__(self, keep_s: float, period_s: float) -> None:
+        self.keep_s, self.period_s = keep_s, period_s
+        self.latest: _Frame | None = None
+        self.history: deque[_Frame] = deque()
+
+    def add(self, f: _Frame) -> None:
+        self.latest = f
+        if not self.history or f.t - self.history[-1].t >= 0.9 * self.period_s:  # tolerate jitter
+            self.history.append(f)
+        while self.history and f.t - self.history[0].t > self.keep_s + self.period_s:
+            self.history.popleft()
+
+    def sample(self, offsets_s: list[float]) -> list[_Frame]:
+        """Frames nearest to ``latest.t - offset``; before the oldest frame, the oldest (as training
+        clamps history indices at the episode start)."""
+        assert self.latest is not None
+        pool = list(self.history) + [self.latest]
+        times = np.array([f.t for f in pool])
+        out = []
+        for off in offsets_s:
+            target = self.latest.t - off
+            out.append(pool[int(np.argmin(np.abs(times - target)))] if off > 0 else self.latest)
+        return out
+
+
+class StateHistory:
+    """48-D states by control step; cleared when the step goes backwards (a new episode)."""
+
+    def __init__(self, keep_steps: int) -> None:
+        self.keep_steps = keep_steps
+        self.states: dict[int, np.ndarray] = {}
+        self.last_step = -1
+
+    def add(self, step: int, state: np.ndarray) -> None:
+        if step < self.last_step:
+            self.states.clear()
+        self.last_step = step
+        self.states[step] = np.asarray(state, dtype=np.float64)
+        for s in [s for s in self.states if s < step - self.keep_steps]:
+            del self.states[s]
+
+    def sample(self, step: int, stride: int, k: int, tol: int) -> tuple[np.ndarray, np.ndarray]:
+        """(k, 48) states at steps ``step - j*stride`` (oldest first) and a (k,) validity mask."""
+        out = np.zeros((k, STATE_DIM))
+        valid = np.zeros(k, dtype=bool)
+        steps = np.array(sorted(self.states))
+        for i in range(k):
+            target = max(0, step - (k - 1 - i) * stride)  # clamped at 0 like training's history
+            if len(steps):
+                j = int(np.argmin(np.abs(steps - target)))
+                if abs(int(steps[j]) - target) <= tol:
+                    out[i], valid[i] = self.states[int(steps[j])], True
+        out[~valid] = self.states.get(step, out[-1])  # any finite value: masked by the model anyway
+        return out, valid
+
+
+def _pick_device(device: str, dtype: str) -> tuple[torch.device, torch.dtype]:
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dtype == "auto":
+        dt = torch.bfloat16 if dev.type == "cuda" else torch.float32
+    else:
+        dt = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
+    return dev, dt
+
+
+def checkpoint_id(directory: str | Path) -> str:
+    """A short stable id of a checkpoint directory: its name plus a hash of its config and stats."""
+    d = Path(directory)
+    h = hashlib.sha256()
+    for name in ("config.json", "norm_stats.json"):
+        p = d / name
+        if p.is_file():
+            h.update(p.read_bytes())
+    return f"{d.name}@{h.hexdigest()[:10]}"
+
+
+class PolicyRuntime:
+    def __init__(
+        self,
+        checkpoint: str | Path | LoadedCheckpoint,
+        *,
+        robot_id: str = "sim0",
+        device: str = "auto",
+        dtype: str = "auto",
+        num_steps: int | None = None,
+        max_frame_age_s: float = 0.5,
+        frame_store_period_s: float = 0.1,
+        state_tolerance_steps: int = 4,
+        clock: Callable[[], float] = time.monotonic,
+        seed: int = 0,
+        model_id: str | None = None,
+    ) -> None:
+        self.device, self.dtype = _pick_device(device, dtype)
+        if isinstance(checkpoint, LoadedCheckpoint):
+            ck = checkpoint
+            ck.model.to(self.device, self.dtype).eval()
+            self.model_id = model_id or ck.config.name
+        else:
+            ck = load_checkpoint(checkpoint, device=self.device, dtype=self.dtype)
+            self.model_id = model_id or checkpoint_id(checkpoint)
+        self.ck = ck
+        self.model, self.transform, self.config = ck.model, ck.transform, ck.config
+        i = self.config.inputs
+        self.robot_id = robot_id
+        self.cameras = tuple(i.cameras)
+        self.required_camera = self.cameras[0]
+        self.max_delay = self.config.flow.train_max_delay
+        self.num_steps = num_steps or self.config.flow.num_inference_steps
+        self.max_frame_age_s = max_frame_age_s
+        self.state_tolerance_steps = state_tolerance_steps
+        self.clock = clock
+        window = (i.history_frames - 1) / i.history_fps
+        self.frames = {c: FrameHistory(window, frame_store_period_s) for c in self.cameras}
+        self.history_offsets = [(i.history_frames - 1 - j) / i.history_fps for j in range(i.history_frames)]
+        self.state_stride = int(round(i.source_fps / i.history_fps))
+        self.states = StateHistory(keep_steps=self.state_stride * i.history_frames + 8)
+        self.instruction: str | None = None
+        self.rejects: Counter[str] = Counter()
+        self.counts: Counter[str] = Counter()
+        self.timing_sum: Counter[str] = Counter()
+        self.last_timing: dict[str, float] = {}
+        self._chunk_id = 0
+        self._lock = threading.Lock()
+        self._infer_lock = threading.Lock()
+        self._gen = torch.Generator(device=self.device).manual_seed(seed)
+
+    # ------------------------------------------------------------------ inputs
+    def reject(self, cause: str, msg: str) -> RequestError:
+        self.rejects[cause] += 1
+        return RequestError(cause, msg)
+
+    def observe_frame(
+        self,
+        camera: str,
+        image: np.ndarray,
+        K: np.ndarray,
+        *,
+        t: float | None = None,
+        stamp_ns: int = 0,
+        encoding: str = "rgb8",
+    ) -> bool:
+        """Store one camera frame; False (counted) if it cannot be model input. Cheap: one resize."""
+        if camera not in self.frames:
+            self.counts["frames_ignored"] += 1
+            return False
+        img = np.asarray(image)
+        if encoding not in ("rgb8", "bgr8") or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            self.rejects["bad_frame"] += 1
+            return False
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            self.rejects["bad_frame"] += 1
+            return False
+        if encoding == "bgr8":
+            img = img[..., ::-1]
+        i = self.config.inputs
+        small = np.ascontiguousarray(resize_image(img, i.image_height, i.image_width))
+        if small is img or small.base is img:  # already the right size: own a copy past the callback
+            small = small.copy()
+        f = _Frame(
+            t=self.clock() if t is None else float(t),
+            image=small,
+            K=scale_intrinsics(K, img.shape[:2], (i.image_height, i.image_width)),
+            stamp_ns=int(stamp_ns),
+        )
+        with self._lock:
+            self.frames[camera].add(f)
+        self.counts["frames"] += 1
+        return True
+
+    def set_instruction(self, text: str) -> None:
+        """Validate and set the instruction; a bad one is refused *and clears* the current one, so
+        the robot never keeps acting on a task the user tried to replace."""
+        try:
+            self.transform.encode_instruction(text)
+        except InputError as e:
+            with self._lock:
+                self.instruction = None
+            raise self.reject("bad_instruction", str(e)) from None
+        with self._lock:
+            self.instruction = text.strip()
+
+    def reset(self) -> None:
+        """Forget frames, states and the instruction (a new episode or a new robot session)."""
+        with self._lock:
+            for c in self.frames:
+                self.frames[c] = FrameHistory(self.frames[c].keep_s, self.frames[c].period_s)
+            self.states = StateHistory(self.states.keep_steps)
+            self.instruction = None
+
+    def check_request(self, req: InferenceRequest) -> None:
+        """The cheap checks a server runs in its callback before queueing a request."""
+        if req.robot_id != self.robot_id:
+            raise self.reject("unknown_robot", f"this server serves robot {self.robot_id!r}, not {req.robot_id!r}")
+        if req.delay > self.max_delay:
+            raise self.reject(
+                "delay_too_large", f"delay {req.delay} > {self.max_delay}, the largest this checkpoint was trained for"
+            )
+        if req.instruction is None and self.instruction is None:
+            raise self.reject("no_instruction", "no valid instruction yet (publish one on policy/instruction)")
+
+    # ------------------------------------------------------------------ inference
+    def _observation(self, req: InferenceRequest) -> tuple[dict[str, Any], np.ndarray, int]:
+        now = self.clock()
+        with self._lock:
+            instruction = req.instruction if req.instruction is not None else self.instruction
+            self.states.add(req.step, req.state)
+            states, valid = self.states.sample(req.step, self.state_stride, len(self.history_offsets),
+                                               self.state_tolerance_steps)
+            images, intr = {}, {}
+            stamp = 0
+            for cam in self.cameras:
+                fh = self.frames[cam]
+                if fh.latest is None:
+                    if cam == self.required_camera:
+                        raise self.reject("missing_frames", f"no frame from camera {cam!r} yet")
+                    continue
+                age = now - fh.latest.t
+                if age > self.max_frame_age_s:
+                    if cam == self.required_camera:
+                        raise self.reject("stale_frames", f"newest {cam!r} frame is {age:.2f}s old "
+                                                          f"(limit {self.max_frame_age_s:.2f}s)")
+                    self.counts[f"camera_skipped_stale/{cam}"] += 1
+                    continue
+                picked = fh.sample(self.history_offsets)
+                images[cam] = np.stack([f.image for f in picked])
+                intr[cam] = picked[-1].K
+                if cam == self.required_camera:
+                    stamp = picked[-1].stamp_ns
+        if instruction is None:
+            raise self.reject("no_instruction", "no valid instruction")
+        sample = {
+            "images": images,
+            "intrinsics": intr,
+            "state_history": states,
+            "T_cam_ref": np.eye(4),  # requests carry camera-frame states
+            "instruction": instruction,
+        }
+        return sample, valid, stamp
+
+    def infer(self, req: InferenceRequest) -> ActionChunk:
+        """One chunk for ``req``: preprocess, one backbone pass, ``num_steps`` denoising steps."""
+        self.check_request(req)
+        t0 = time.perf_counter()
+        sample, valid, stamp = self._observation(req)
+        try:
+            item = self.transform(sample)
+        except InputError as e:
+            cause = "bad_instruction" if "instruction" in str(e) else "bad_request"
+            raise self.reject(cause, str(e)) from None
+        batch = self.transform.collate([item])
+        batch["proprio_valid"] = torch.from_numpy(valid[None])
+        state_t = item["state_t"]
+        prefix_rel = to_relative(state_t, req.prefix) if req.delay else np.zeros((0, STATE_DIM))
+        prefix = torch.from_numpy(self.transform.normalize_prefix(req.prefix, state_t))[None] if req.delay else None
+        t1 = time.perf_counter()
+        with self._infer_lock:
+            try:
+                out = self.model.sample_actions(
+                    batch, prefix=prefix, delay=req.delay, num_steps=self.num_steps, generator=self._gen
+                )
+            except Exception as e:
+                self.rejects["inference_error"] += 1
+                log.exception("inference failed")
+                raise RequestError("inference_error", f"{type(e).__name__}: {e}") from e
+        rel = self.transform.norm_stats.unnormalize_action(out.actions[0].cpu().numpy().astype(np.float64))
+        if req.delay:
+            err = float(np.abs(rel[: req.delay] - prefix_rel).max())
+            if err > 1e-3:  # the sampler holds the prefix exactly; anything else is a bug upstream
+                self.rejects["inference_error"] += 1
+                raise RequestError("inference_error", f"chunk prefix deviates from the committed prefix by {err}")
+            rel[: req.delay] = prefix_rel  # bit-exact on the wire
+        if not np.all(np.isfinite(rel)):
+            self.rejects["inference_error"] += 1
+            raise RequestError("inference_error", "non-finite actions")
+        t2 = time.perf_counter()
+        timing = {
+            "preprocess_ms": (t1 - t0) * 1e3,
+            "backbone_ms": out.timing_s["backbone"] * 1e3,
+            "denoise_ms": out.timing_s["denoise"] * 1e3,
+            "total_ms": (t2 - t0) * 1e3,
+        }
+        with self._lock:
+            cid = self._chunk_id
+            self._chunk_id += 1
+            self.counts["chunks"] += 1
+            self.timing_sum.update(timing)
+            self.last_timing = timing
+        return ActionChunk(
+            chunk_id=cid,
+            start_step=req.step,
+            delay=req.delay,
+            horizon=self.config.inputs.chunk_horizon,
+            actions=rel.astype(np.float32),
+            reference_state=state_t.astype(np.float32),
+            prefix=prefix_rel.astype(np.float32),
+            instruction=sample["instruction"],
+            model_id=self.model_id[:128],
+            obs_stamp_ns=stamp,
+            timing=StageTiming(**timing),
+        )
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        now = self.clock()
+        with self._lock:
+            n = max(self.counts["chunks"], 1)
+            return {
+                "model_id": self.model_id,
+                "config": self.config.name,
+                "device": str(self.device),
+                "dtype": str(self.dtype).removeprefix("torch."),
+                "robot_id": self.robot_id,
+                "cameras": list(self.cameras),
+                "max_delay": self.max_delay,
+                "num_steps": self.num_steps,
+                "horizon": self.config.inputs.chunk_horizon,
+                "instruction": self.instruction,
+                "chunks": self.counts["chunks"],
+                "counts": dict(self.counts),
+                "rejects": dict(self.rejects),
+                "frame_age_s": {
+                    c: (round(now - f.latest.t, 3) if f.latest is not None else None) for c, f in self.frames.items()
+                },
+                "last_timing_ms": {k: round(v, 2) for k, v in self.last_timing.items()},
+                "mean_timing_ms": {k: round(v / n, 2) for k, v in self.timing_sum.items()},
+            }
