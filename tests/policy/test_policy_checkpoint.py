@@ -157,3 +157,28 @@ def test_dino_teacher_from_a_local_dir(tmp_path, tiny_cfg):
     assert not any(p.requires_grad for p in t2.parameters())
     with pytest.raises(FileNotFoundError):
         DinoTeacher.from_local_dir(tmp_path / "none")
+
+
+def test_bfloat16_load_keeps_the_prefix_exact(saved, tiny_model, batch_two_cams):
+    """The serving path on a GPU loads in bf16; the committed prefix must survive it bit-exactly."""
+    ck = load_checkpoint(saved, dtype=torch.bfloat16)
+    assert ck.model.action_expert.action_in.weight.dtype == torch.bfloat16
+    out = _chunk(ck.model, batch_two_cams)
+    assert out.dtype == torch.float32
+    assert torch.equal(out[:, :4], batch_two_cams["actions"][:, :4])
+    assert (out - _chunk(tiny_model, batch_two_cams)).abs().max() < 0.05
+
+
+def test_cli_init_and_info(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.policy.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["init", "--out", str(tmp_path / "c"), "--max-delay", "3"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["info", str(tmp_path / "c")])
+    assert r.exit_code == 0 and json.loads(r.output)["max_delay"] == 3
+    assert load_checkpoint(tmp_path / "c").model.config.flow.train_max_delay == 3
+    r = runner.invoke(app, ["info", str(tmp_path / "missing")])
+    assert r.exit_code == 2

@@ -249,3 +249,33 @@ def test_egosteer_2b_builds_on_meta_with_paper_sizes():
     assert (cfg.flow.deploy_delay, cfg.flow.deploy_keep_steps, cfg.flow.num_noise_samples) == (4, 12, 4)
     tc = model.backbone.qwen.config.text_config
     assert (tc.num_hidden_layers, tc.hidden_size, tc.num_key_value_heads) == (28, 2048, 8)
+
+
+def test_vlm_loss_on_text_and_single_image_samples(tiny_model, transform, rtc_cfg):
+    """L_VLM: next-token loss on co-training conversations through Qwen3-VL's own forward."""
+    from services.policy.model.preprocess import patchify_video
+
+    b = rtc_cfg.backbone
+    tok = transform.tokenizer
+    ids = tok.encode("user: what is on the table? assistant: a cup and a plate", add_special_tokens=False).ids
+    x = torch.tensor([ids])
+    labels = x.clone()
+    labels[:, : len(ids) // 2] = -100  # only the answer is supervised
+    loss = tiny_model.vlm_loss({"input_ids": x, "attention_mask": torch.ones_like(x), "labels": labels})
+    assert torch.isfinite(loss) and 0 < loss.detach().item() < 20
+
+    img = np.random.default_rng(0).random((64, 64, 3), dtype=np.float32) * 2 - 1
+    pix = torch.from_numpy(patchify_video(np.stack([img, img]).transpose(0, 3, 1, 2), b.patch_size, 2, 2))
+    n_img = pix.shape[0] // 4
+    seq = [b.vision_start_token_id] + [b.image_token_id] * n_img + [b.vision_end_token_id] + ids
+    x = torch.tensor([seq])
+    types = (x == b.image_token_id).long()
+    labels = torch.full_like(x, -100)
+    labels[:, -len(ids) // 2 :] = x[:, -len(ids) // 2 :]
+    tiny_model.train()
+    loss = tiny_model.vlm_loss({
+        "input_ids": x, "attention_mask": torch.ones_like(x), "labels": labels, "pixel_values": pix,
+        "image_grid_thw": torch.tensor([[1, 8, 8]]), "mm_token_type_ids": types,
+    })
+    loss.backward()
+    assert tiny_model.backbone.qwen.visual.patch_embed.proj.weight.grad.abs().sum() > 0

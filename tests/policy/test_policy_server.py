@@ -211,3 +211,10 @@ def test_server_process_refuses_a_bad_checkpoint_and_stops_on_sigterm(tmp_path, 
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_client_needs_neither_torch_nor_the_model():
+    code = ("import sys, services.policy.client, services.policy.protocol; "
+            "bad = [m for m in ('torch', 'transformers', 'services.policy.model') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

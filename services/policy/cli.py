@@ -1,0 +1,80 @@
+"""``egosteer policy ...``: make a checkpoint, inspect one, serve one, time one.
+
+    egosteer policy init --config egosteer-tiny --out checkpoints/tiny-untrained --max-delay 5
+    egosteer policy info checkpoints/tiny-untrained
+    egosteer policy serve --checkpoint checkpoints/tiny-untrained
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="EgoSteer policy: checkpoints and the policy server.")
+
+
+@app.command()
+def init(
+    out: Annotated[Path, typer.Option(help="checkpoint directory to write")],
+    config: Annotated[str, typer.Option(help="registered config name")] = "egosteer-tiny",
+    max_delay: Annotated[int, typer.Option(help="RTC delays the checkpoint accepts (0 = pre-training)")] = 5,
+    seed: Annotated[int, typer.Option()] = 0,
+    overwrite: Annotated[bool, typer.Option()] = False,
+) -> None:
+    """Write a freshly initialised checkpoint (tiny configs only: the tokenizer is trained locally)."""
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+
+    cfg = get_config(config)
+    cfg.flow.train_max_delay = max_delay
+    model = build_model(cfg, seed=seed)
+    d = save_checkpoint(out, model, default_transform(cfg), metadata={"step": 0, "note": "untrained"},
+                        overwrite=overwrite)
+    typer.echo(f"wrote {d}")
+
+
+@app.command()
+def info(checkpoint: Annotated[Path, typer.Argument(help="checkpoint directory")]) -> None:
+    """Config name, sizes, trained delay and metadata of a checkpoint (reads no weights)."""
+    from services.policy.model.checkpoint import CheckpointError, read_config
+
+    try:
+        cfg = read_config(checkpoint)
+    except CheckpointError as e:
+        typer.echo(str(e), err=True)
+        raise typer.Exit(2)
+    meta_p = checkpoint / "metadata.json"
+    out = {
+        "config": cfg.name,
+        "cameras": list(cfg.inputs.cameras),
+        "image": [cfg.inputs.image_height, cfg.inputs.image_width],
+        "history_frames": cfg.inputs.history_frames,
+        "horizon": cfg.inputs.chunk_horizon,
+        "max_delay": cfg.flow.train_max_delay,
+        "num_inference_steps": cfg.flow.num_inference_steps,
+        "metadata": json.loads(meta_p.read_text()) if meta_p.is_file() else {},
+    }
+    typer.echo(json.dumps(out, indent=1))
+
+
+@app.command()
+def serve(
+    checkpoint: Annotated[Path, typer.Option(help="checkpoint directory")],
+    device: Annotated[str, typer.Option(help="auto | cpu | cuda[:N]")] = "auto",
+    num_steps: Annotated[Optional[int], typer.Option(help="Euler steps (default: the checkpoint's)")] = None,
+    connect: Annotated[Optional[str], typer.Option(help="router endpoint")] = None,
+    robot_id: Annotated[Optional[str], typer.Option(help="robot namespace")] = None,
+) -> None:
+    """Run the policy server until SIGTERM/Ctrl-C."""
+    from services.policy.server import main
+
+    argv = ["--checkpoint", str(checkpoint), "--device", device]
+    if num_steps:
+        argv += ["--num-steps", str(num_steps)]
+    if connect:
+        argv += ["--connect", connect]
+    if robot_id:
+        argv += ["--robot-id", robot_id]
+    raise typer.Exit(main(argv))
