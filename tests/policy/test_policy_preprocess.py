@@ -133,3 +133,13 @@ def test_mismatched_tokenizer_is_refused(tiny_cfg):
 
     with pytest.raises(ValueError, match="special"):
         EgoSteerTransform(tiny_cfg, Tokenizer(models.BPE()), NormStats.identity())
+
+
+def test_transform_survives_spawned_dataloader_workers(transform, tiny_cfg):
+    """Workers started with "spawn" get the transform pickled (memory only; checkpoints never pickle)."""
+    import pickle
+
+    clone = pickle.loads(pickle.dumps(transform))
+    s = raw_sample(tiny_cfg, np.random.default_rng(0))
+    a, b = transform(s), clone(s)
+    assert all(np.array_equal(a[k], b[k]) for k in a)

@@ -226,6 +226,16 @@ class EgoSteerTransform:
         tp = b.temporal_patch_size
         self.group_times = [(times[g * tp] + times[g * tp + tp - 1]) / 2 for g in range(self.groups)]
 
+    # DataLoader workers started with "spawn" receive the transform by pickling: drop the cache.
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_encode", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._encode = functools.lru_cache(maxsize=4096)(self._encode_uncached)
+
     # -- text
     def _encode_uncached(self, text: str) -> tuple[int, ...]:
         return tuple(self.tokenizer.encode(text, add_special_tokens=False).ids)
