@@ -262,6 +262,21 @@ class ClipResult:
     episodes: list[ef.Episode]
     candidates: list[dict]  # dataset-wise statistics per episode for finalize()
     report: Report
+    scan: Scan | None = None  # the pass's per-frame results (diagnostics, re-gating with other thresholds)
+
+
+def prefilter_segments(scan: Scan, cfg: PrefilterConfig, n_limit: int | None = None) -> tuple[np.ndarray, list[Segment]]:
+    """Per-frame validity and segments from a scan, re-gating its detections with ``cfg``.
+
+    Detections and LK fits do not depend on the thresholds, so another profile (a per-dataset
+    area bound, say) re-runs in microseconds without touching the pixels again.
+    """
+    hand_ok = np.array([hand_gate(d, cfg).ok for d in scan.dets], bool)
+    cam_ok = np.asarray(scan.cam_frac) <= cfg.max_translation_frac
+    valid = cam_ok & hand_ok
+    if n_limit is not None:
+        valid = valid[:n_limit]
+    return valid, segments_from_valid(valid, cfg.min_invalid_run, cfg.min_segment_frames)
 
 
 def _rgb_from_jpegs(jpegs: list[bytes]) -> np.ndarray:
@@ -331,10 +346,7 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
                     hand_gate_pass=float(scan.hand_ok.mean()) if n else 0.0)
 
     # ---- pre-filter: segments
-    valid = scan.cam_ok & scan.hand_ok
-    if native is not None:
-        valid = valid[: len(native["T_c_w"])]
-    segs = segments_from_valid(valid, cfg.prefilter.min_invalid_run, cfg.prefilter.min_segment_frames)
+    valid, segs = prefilter_segments(scan, cfg.prefilter, len(native["T_c_w"]) if native is not None else None)
     st["prefilter"].frames_in = n
     st["prefilter"].seconds = scan.timings.get("camera_gate", 0.0) + scan.timings.get("detect", 0.0)
     if not segs:
@@ -347,7 +359,7 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
         rep.drop("prefilter", clip_id, reason, frames=n)
         clip_rec["reason"] = reason
         rep.wall_s = time.perf_counter() - t_start
-        return ClipResult([], [], rep)
+        return ClipResult([], [], rep, scan)
     st["prefilter"].kept = len(segs)
     st["prefilter"].frames_out = sum(len(s) for s in segs)
 
@@ -481,7 +493,7 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
     else:
         clip_rec["reason"] = rep.drops[-1]["reason"] if rep.drops else "no episode"
     rep.wall_s = time.perf_counter() - t_start
-    return ClipResult(episodes, cand_stats, rep)
+    return ClipResult(episodes, cand_stats, rep, scan)
 
 
 # ----------------------------------------------------------------------------- many clips, staging, finalize

@@ -40,6 +40,10 @@ class PrefilterConfig:
     lk_levels: int = 4
     ransac_thresh_px: float = 3.0
     min_tracked: int = 16
+    #: fewer RANSAC inliers than this and the fit is not trusted. On low-texture egocentric
+    #: scenes (EgoDex) only ~30 of the 128 grid points track at all and 4-10 agree, so the bound
+    #: is absolute and small, not a fraction of the grid.
+    min_inliers: int = 3
 
 
 def grid_points(width: int, height: int, n: int = 128) -> np.ndarray:
@@ -111,6 +115,8 @@ class CameraGate:
         t, inl = similarity_translation(self._grid[good], p1[good], np.array([w / 2, h / 2]), cfg.ransac_thresh_px)
         if t is None:
             return CameraGateResult(False, float("inf"), float("inf"), 0, "no similarity fit")
+        if inl < cfg.min_inliers:
+            return CameraGateResult(False, float(np.linalg.norm(t)), float("inf"), inl, "unreliable flow")
         return camera_gate_decision(float(np.linalg.norm(t)), longer, inl, cfg)
 
 
@@ -203,3 +209,18 @@ def segments_from_valid(valid: np.ndarray, min_invalid_run: int = 3, min_len: in
             segs.append(Segment(s, e))
         i = j
     return segs
+
+
+def calibrate_min_area(operator_areas: np.ndarray, quantile: float = 0.05) -> float:
+    """The paper's calibration of the area lower bound, from boxes known to be the operator's.
+
+    The paper labelled small boxes by hand on Egocentric-10K/100K and chose the bound that drops
+    most bystanders' hands while keeping the operator's; with boxes that are known to be the
+    operator's (a natively annotated dataset, or a manual pass), the bound is the area that keeps
+    ``1 - quantile`` of them. Area scales with the camera's field of view, so the bound belongs
+    to a dataset (camera), not to the pipeline.
+    """
+    a = np.asarray(operator_areas, np.float64)
+    if len(a) == 0:
+        raise ValueError("no operator boxes to calibrate on")
+    return float(np.floor(np.quantile(a, quantile) * 1000) / 1000)
