@@ -13,7 +13,7 @@ answered at once with their cause and counted in the service status (``rejects``
 Run it with ``python -m services.policy.server --checkpoint DIR`` or through the service registry
 (``egosteer run policy --set checkpoint=DIR``). Options: ``checkpoint`` (required), ``device``
 (``auto``: CUDA with bf16 when a GPU is there, else CPU float32), ``dtype``, ``num_steps``,
-``max_frame_age_s``.
+``max_frame_age_s``, ``cpu_threads`` (torch intra-op threads, default 1; 0 leaves torch's default).
 """
 
 from __future__ import annotations
@@ -42,12 +42,21 @@ class PolicyService(Service):
         dtype: str = "auto",
         num_steps: int | None = None,
         max_frame_age_s: float = 0.5,
+        cpu_threads: int = 1,
         **options: Any,
     ) -> None:
         super().__init__(node, **options)
         if not checkpoint:
             raise ValueError("the policy service needs a checkpoint directory (--set checkpoint=DIR)")
+        import torch
+
         from services.policy.runtime import PolicyRuntime  # torch and the model load here, not on import
+
+        if cpu_threads and cpu_threads > 0:
+            # On the shared 2-core dev machine 2 intra-op threads were no faster for the tiny model
+            # (median 37-60 ms vs 45-49 ms per chunk) and once 10x slower at p90 under load, while
+            # the simulator and controller need the cores too.
+            torch.set_num_threads(int(cpu_threads))
 
         self.runtime = PolicyRuntime(
             checkpoint,
@@ -179,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dtype", default="auto")
     ap.add_argument("--num-steps", type=int, default=None)
     ap.add_argument("--max-frame-age-s", type=float, default=0.5)
+    ap.add_argument("--cpu-threads", type=int, default=1)
     ap.add_argument("--connect", default=None)
     ap.add_argument("--robot-id", default=None)
     a = ap.parse_args(argv)
@@ -198,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = BusConfig.from_env(connect=a.connect, robot_id=a.robot_id)
     return run_service(
         PolicyService, cfg, checkpoint=a.checkpoint, device=a.device, dtype=a.dtype,
-        num_steps=a.num_steps, max_frame_age_s=a.max_frame_age_s,
+        num_steps=a.num_steps, max_frame_age_s=a.max_frame_age_s, cpu_threads=a.cpu_threads,
     )
 
 
