@@ -14,7 +14,6 @@ prefix, made relative to ``reference_state``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,7 +129,3 @@ class InferenceRequest:
             request_id=params.get("request_id", 0),
             stamp_ns=params.get("stamp_ns", 0),
         )
-
-
-def finite_ms(x: float) -> float:
-    return float(x) if math.isfinite(x) and x >= 0 else 0.0

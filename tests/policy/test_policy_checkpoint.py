@@ -10,7 +10,6 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from policy_helpers import randomize_zero_init
 from services.policy.model import CheckpointError, DinoTeacher, build_model, load_checkpoint, save_checkpoint
 from services.policy.model.backbone import load_qwen_weights
 
