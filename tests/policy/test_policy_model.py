@@ -279,3 +279,20 @@ def test_vlm_loss_on_text_and_single_image_samples(tiny_model, transform, rtc_cf
     })
     loss.backward()
     assert tiny_model.backbone.qwen.visual.patch_embed.proj.weight.grad.abs().sum() > 0
+
+
+def test_expert_heads_may_share_backbone_kv_heads(transform, tiny_cfg, rng):
+    """GQA-style pairing (expert heads a multiple of the backbone's KV heads) runs end to end."""
+    cfg = copy.deepcopy(tiny_cfg)
+    cfg.backbone.num_key_value_heads = 1
+    model = build_model(cfg, seed=0)
+    randomize_zero_init(model)
+    assert model.action_expert.blocks[0].attn.kv_groups == 2
+    batch = transform.collate([transform(raw_sample(cfg, rng))])
+    out = model.compute_loss(batch)
+    assert torch.isfinite(out.loss)
+    assert model.sample_actions(batch, num_steps=2).actions.shape == (1, 32, 48)
+    bad = copy.deepcopy(tiny_cfg)
+    bad.action_expert.num_heads, bad.action_expert.hidden_size = 3, 96
+    with pytest.raises(ValueError, match="multiple"):
+        bad.validate()
