@@ -68,10 +68,12 @@ ARM_MASS = (1.3, 1.0, 1.4, 0.8, 1.0, 0.6, 0.4)  #: link masses (kg), about 6.5 k
 
 #: Sign of each arm joint under the left/right mirror (y -> -y): rolls flip, pitches do not.
 ARM_MIRROR = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
-#: Home configuration: both wrists at (0.46, +-0.16, 0.93), palms down, fingers forward and 30 deg
-#: down, elbows out, every joint at least 30 % of its range from a limit. Found once with
-#: :func:`services.simulator.kinematics.solve_arm_ik` from random starts; the right arm is the mirror.
-_HOME_LEFT = (0.063, 1.027, 0.308, 1.603, -0.322, -1.25, -1.205)
+#: Home configuration: both wrists at (0.49, +-0.18, 1.03), 28 cm above the table and clear of the
+#: tallest fixtures (laptop lid, cabinet), palms down, fingers forward and 30 deg down, elbows out
+#: to the sides at shoulder height (mostly out of the head camera's view), every joint at least
+#: 38 % of its range from a limit. Found once with :func:`services.simulator.kinematics.solve_arm_ik`
+#: from random starts (the widest elbow among those solutions); the right arm is the mirror.
+_HOME_LEFT = (-0.111, 1.147, 0.128, 1.46, -0.555, -1.302, -0.931)
 HOME_ARM_Q = {
     "left": _HOME_LEFT,
     "right": tuple(q * s for q, s in zip(_HOME_LEFT, ARM_MIRROR, strict=True)),
@@ -109,7 +111,7 @@ THUMB_COUPLING = 0.5
 HAND_KP = {"thumb_rot": 4.0, "thumb_flex": 4.0, "index": 3.0, "middle": 3.0, "ring": 3.0, "little": 3.0}
 HAND_FORCE = 1.5  #: actuator torque limit (N m): ~15 N at a fingertip
 HAND_ARMATURE = 0.002
-GRIP_FRICTION = (1.5, 0.02, 0.002)  #: sliding, torsional, rolling (condim 6 on the pads)
+GRIP_FRICTION = (1.5, 0.02, 0.002)  #: sliding, torsional, rolling (condim 4: torsional friction resists spin)
 
 #: Hand joint presets (thumb_rot, thumb_flex, index, middle, ring, little), rad.
 HAND_HOME = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -161,12 +163,14 @@ class CameraSpec:
     body: str
 
 
+HEAD_POS = (-0.01, 0.0, 1.48)  #: the (fixed) head body; the neck does not move in the paper's experiments
+
 #: RealSense D455 depth: 87 x 58 deg at 16:9. Its 640x480 (4:3) stream is a centre crop with the
 #: same vertical field: fy = 240 / tan(29 deg) = 433 px, fx = fy (square pixels), 73 deg horizontal.
 D455_VFOV_DEG = 58.0
 DEFAULT_IMAGE_SIZE = (640, 480)  #: (width, height)
 CAMERA_SPECS = {
-    "head": CameraSpec("head", (0.07, 0.0, 1.46), (0.50, 0.0, TABLE_HEIGHT), D455_VFOV_DEG, "head"),
+    "head": CameraSpec("head", (0.08, 0.0, 1.50), (0.54, 0.0, TABLE_HEIGHT), D455_VFOV_DEG, "head"),
     "chest": CameraSpec("chest", (0.09, 0.0, 1.10), (0.46, 0.0, TABLE_HEIGHT), D455_VFOV_DEG, "torso"),
 }
 assert tuple(CAMERA_SPECS) == robot.CAMERAS
@@ -191,11 +195,11 @@ def _contact(kind: str) -> dict[str, int]:
 def add_defaults(default: ET.Element) -> None:
     """Default classes for the robot (joint dynamics, actuator gains live on the elements)."""
     arm = sub(default, "default", class_="arm")
-    sub(arm, "joint", damping=2.0, frictionloss=0.1)
+    sub(arm, "joint", damping=2.0)
     sub(arm, "geom", type="capsule", rgba="0.85 0.86 0.88 1", condim=3, friction="0.8 0.01 0.001", **_contact("arm"))
     hand = sub(default, "default", class_="hand")
-    sub(hand, "joint", damping=0.05, armature=HAND_ARMATURE, frictionloss=0.005)
-    sub(hand, "geom", type="capsule", rgba="0.12 0.12 0.13 1", condim=6, friction=GRIP_FRICTION, **_contact("hand"))
+    sub(hand, "joint", damping=0.05, armature=HAND_ARMATURE)
+    sub(hand, "geom", type="capsule", rgba="0.12 0.12 0.13 1", condim=4, friction=GRIP_FRICTION, **_contact("hand"))
     body = sub(default, "default", class_="torso")
     sub(body, "geom", rgba="0.3 0.32 0.35 1", **_contact("body"))
 
@@ -294,12 +298,12 @@ def add_torso(worldbody: ET.Element) -> None:
     torso = sub(worldbody, "body", name="torso", pos=(0, 0, 0), childclass="torso")
     sub(torso, "geom", name="torso_column", type="box", pos=(-0.09, 0, 0.55), size=(0.09, 0.09, 0.55))
     sub(torso, "geom", name="chest", type="box", pos=(-0.04, 0, 1.05), size=(0.09, 0.11, 0.2))
-    sub(torso, "geom", name="neck", type="cylinder", pos=(-0.03, 0, 1.3), size=(0.035, 0.06))
-    head = sub(torso, "body", name="head", pos=(-0.02, 0, 1.42))
+    sub(torso, "geom", name="neck", type="cylinder", pos=(-0.03, 0, 1.34), size=(0.035, 0.1))
+    head = sub(torso, "body", name="head", pos=HEAD_POS)
     sub(head, "geom", name="head_shell", type="box", size=(0.08, 0.09, 0.07), rgba="0.2 0.21 0.23 1")
     for spec in CAMERA_SPECS.values():
         mount = head if spec.body == "head" else torso
-        origin = np.array([-0.02, 0.0, 1.42]) if spec.body == "head" else np.zeros(3)
+        origin = np.asarray(HEAD_POS) if spec.body == "head" else np.zeros(3)
         sub(mount, "camera", name=spec.name, mode="fixed", pos=np.asarray(spec.pos) - origin,
             xyaxes=look_at_xyaxes(np.asarray(spec.pos), np.asarray(spec.target)), fovy=spec.fovy_deg)
         # a small visual housing for the camera, outside its own view frustum

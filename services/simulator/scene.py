@@ -47,8 +47,11 @@ class SceneBuilder:
         self.root = ET.Element("mujoco", model="egosteer_tabletop")
         sub(self.root, "compiler", angle="radian", autolimits="true")
         # implicitfast: stable with stiff position servos; elliptic cones + impratio reduce grasp slip.
-        sub(self.root, "option", timestep=PHYSICS_DT, integrator="implicitfast", cone="elliptic", impratio=10,
-            iterations=30, ls_iterations=10)
+        # Sleeping: resting, untouched objects drop out of collision and the solver until something
+        # touches them (about 2x faster on a cluttered table; idle objects are the common case).
+        option = sub(self.root, "option", timestep=PHYSICS_DT, integrator="implicitfast", cone="elliptic", impratio=10,
+                     iterations=30, ls_iterations=10)
+        sub(option, "flag", sleep="enable")
         sub(self.root, "size", memory="40M")
         visual = sub(self.root, "visual")
         sub(visual, "global", offwidth=rm.DEFAULT_IMAGE_SIZE[0], offheight=rm.DEFAULT_IMAGE_SIZE[1])
@@ -59,12 +62,15 @@ class SceneBuilder:
         self.default = sub(self.root, "default")
         rm.add_defaults(self.default)
         obj = sub(self.default, "default", class_="object")
-        sub(obj, "geom", condim=4, friction=OBJECT_FRICTION, **_contact("object"))
+        # condim 3 against the table and each other; hand pads are condim 4, and MuJoCo uses the
+        # larger of the pair, so grasps keep torsional friction.
+        sub(obj, "geom", condim=3, friction=OBJECT_FRICTION, **_contact("object"))
         static = sub(self.default, "default", class_="static")
         sub(static, "geom", condim=3, friction="0.9 0.01 0.001", **_contact("static"))
         marker = sub(self.default, "default", class_="marker")
         sub(marker, "geom", **_contact("visual"))
         self.worldbody = sub(self.root, "worldbody")
+        self.contact = sub(self.root, "contact")
         self.actuator = sub(self.root, "actuator")
         self.equality = sub(self.root, "equality")
         self.objects: dict[str, ObjectInfo] = {}
@@ -225,6 +231,11 @@ class SceneBuilder:
         sub(body, "geom", name=f"{name}_geom", type="box", size=(half[0], half[1], 0.0006), rgba=rgba, class_="marker")
         self._register(ObjectInfo(name, kind, (half[0], half[1]), color, movable=False))
         return body
+
+    def exclude(self, body1: str, body2: str) -> None:
+        """No contacts between two bodies (a fixture and its moving part: MuJoCo's parent filter
+        does not apply when the parent is welded to the world)."""
+        sub(self.contact, "exclude", body1=body1, body2=body2)
 
     # ------------------------------------------------------------------ compile
     def xml(self) -> str:
