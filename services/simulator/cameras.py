@@ -11,6 +11,7 @@ a RealSense reports it.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import mujoco
@@ -67,6 +68,24 @@ class CameraFrame:
     time_ns: int
 
 
+def _gl_context(width: int, height: int):  # -> a mujoco GLContext
+    """A headless GL context: EGL unless ``MUJOCO_GL`` names another backend.
+
+    ``mujoco.GLContext`` is bound when mujoco is first imported, which may have happened before
+    our package set ``MUJOCO_GL``; choosing the backend module here makes rendering headless anyway.
+    """
+    backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    if backend == "egl":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+        from mujoco.egl import GLContext
+    elif backend == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+        from mujoco.osmesa import GLContext  # type: ignore[no-redef]
+    else:
+        GLContext = mujoco.GLContext  # type: ignore[misc]  # noqa: N806
+    return GLContext(width, height)
+
+
 class CameraRenderer:
     """Offscreen renderer that reads RGB and depth from a single pass.
 
@@ -77,7 +96,7 @@ class CameraRenderer:
 
     def __init__(self, max_width: int = 640, max_height: int = 480, max_geom: int = 4000) -> None:
         self.max_width, self.max_height, self.max_geom = max_width, max_height, max_geom
-        self._gl = mujoco.GLContext(max_width, max_height)
+        self._gl = _gl_context(max_width, max_height)
         self._gl.make_current()
         self._model: mujoco.MjModel | None = None
         self._con: mujoco.MjrContext | None = None

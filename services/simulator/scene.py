@@ -55,7 +55,8 @@ class SceneBuilder:
         sub(self.root, "size", memory="40M")
         visual = sub(self.root, "visual")
         sub(visual, "global", offwidth=rm.DEFAULT_IMAGE_SIZE[0], offheight=rm.DEFAULT_IMAGE_SIZE[1])
-        sub(visual, "quality", shadowsize=0, offsamples=0)
+        # Coarser tessellation of round primitives: llvmpipe is vertex-bound here (2x faster at 320x240).
+        sub(visual, "quality", shadowsize=0, offsamples=0, numslices=16, numstacks=8)
         sub(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.45 0.45 0.45", specular="0.05 0.05 0.05")
         sub(visual, "map", znear=0.01, zfar=50)
         self.asset = sub(self.root, "asset")
@@ -81,14 +82,12 @@ class SceneBuilder:
 
     # ------------------------------------------------------------------ base scene
     def _table(self, rgba: Sequence[float], rgba2: Sequence[float] | None) -> None:
-        sub(self.asset, "texture", name="floor_tex", type="2d", builtin="checker", rgb1="0.32 0.33 0.35",
-            rgb2="0.28 0.29 0.31", width=256, height=256)
-        sub(self.asset, "material", name="floor_mat", texture="floor_tex", texrepeat="6 6")
         rgba2 = rgba if rgba2 is None else rgba2
         sub(self.asset, "texture", name="cloth_tex", type="2d", builtin="checker", rgb1=list(rgba)[:3],
             rgb2=list(rgba2)[:3], width=128, height=128)
         sub(self.asset, "material", name="cloth_mat", texture="cloth_tex", texrepeat="8 14")
-        sub(self.worldbody, "geom", name="floor", type="plane", size="3 3 0.1", material="floor_mat", class_="static")
+        # plain floor: a textured plane filling half the head view costs ~1 ms a frame on llvmpipe
+        sub(self.worldbody, "geom", name="floor", type="plane", size="3 3 0.1", rgba="0.3 0.31 0.33 1", class_="static")
         cx, cy = rm.TABLE_CENTER_XY
         hx, hy = rm.TABLE_HALF_SIZE
         table = sub(self.worldbody, "body", name="table", pos=(cx, cy, rm.TABLE_HEIGHT))
