@@ -11,6 +11,8 @@ from typing import Any
 SERVICES: dict[str, str] = {
     "router": "services.router.router:RouterService",
     "monitor": "services.monitor.monitor:MonitorService",
+    "policy": "services.policy.server:PolicyService",
+    "simulator": "services.simulator.service:SimulatorService",
 }
 
 

@@ -89,9 +89,15 @@ def run_service(
     if install_signals and threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
-    node = Node(getattr(factory, "name", "service"), cfg)
-    svc = factory(node, **options)
-    log = svc.log
+    name = getattr(factory, "name", "service")
+    log = logging.getLogger(f"egosteer.{name}")
+    node = Node(name, cfg)
+    try:
+        svc = factory(node, **options)
+    except Exception as e:  # noqa: BLE001 - a bad option or checkpoint: one clear line, exit 2
+        log.error("%s could not start: %s: %s", name, type(e).__name__, e)
+        node.close()
+        return 2
     started = time.time_ns()
     code = 0
     status_pub = node.publisher(node.topics.status(svc.name, node.instance), ServiceStatus)
