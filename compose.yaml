@@ -25,6 +25,15 @@ x-bus-env: &bus-env
   EGOSTEER_ROBOT_ID: sim0
   EGOSTEER_LOG: INFO
 
+x-gpu: &gpu
+  deploy:
+    resources:
+      reservations:
+        devices:
+          - driver: nvidia
+            count: 1
+            capabilities: [gpu]
+
 x-health: &health
   interval: 10s
   timeout: 5s
@@ -59,3 +68,37 @@ services:
       test: ["CMD", "egosteer", "ping", "monitor"]
     x-egosteer:
       ready: alive
+
+  # Writes the policy checkpoint the stack serves, if it is not there yet (an init step).
+  checkpoint:
+    <<: *image
+    restart: "no"
+    command: ["egosteer", "policy", "init", "--out", "/checkpoints/egosteer-tiny-init", "--if-missing"]
+    volumes:
+      - ./checkpoints:/checkpoints
+    x-egosteer:
+      oneshot: true
+      ready_timeout_s: 300
+
+  policy:
+    <<: [*image, *gpu]
+    image: egosteer-gpu:latest
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.gpu
+    command: ["egosteer", "run", "policy", "--set", "checkpoint=/checkpoints/egosteer-tiny-init", "--set", "device=auto"]
+    environment:
+      <<: *bus-env
+    volumes:
+      - ./checkpoints:/checkpoints:ro
+    depends_on:
+      router:
+        condition: service_started
+      checkpoint:
+        condition: service_completed_successfully
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "policy"]
+    x-egosteer:
+      ready: alive
+      ready_timeout_s: 120

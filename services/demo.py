@@ -34,7 +34,7 @@ def run_demo(duration: float = 8.0, port: int | None = None, say=print) -> int:
         finally:
             node.close()
         say(render_text(snap, stack_prefix(stack)))
-        expected = {s.service_name for s in stack.services.values()}
+        expected = {s.service_name for s in stack.services.values() if not s.oneshot}
         alive = {s["service"] for s in snap["services"] if s["alive"]}
         statuses = {t["topic"].split("/")[3] for t in snap["topics"] if "/status/" in t["topic"] and t["count"] > 0}
         missing = sorted(expected - alive)

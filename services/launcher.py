@@ -37,6 +37,8 @@ class ServiceDef:
     ready: str = "alive"  # "alive": wait for its liveliness token; "none": do not wait
     ready_timeout_s: float = 60.0
     service_name: str = ""  # name of its liveliness token (egosteer run NAME)
+    mounts: dict[str, str] = field(default_factory=dict)  # container path -> host path (bind mounts)
+    oneshot: bool = False  # runs to completion before its dependents start (an init step)
 
 
 def load_stack(path: Path = COMPOSE_FILE) -> dict[str, ServiceDef]:
@@ -56,12 +58,17 @@ def load_stack(path: Path = COMPOSE_FILE) -> dict[str, ServiceDef]:
         if isinstance(deps, dict):
             deps = list(deps)
         x = svc.get("x-egosteer") or {}
+        mounts = {}
+        for v in svc.get("volumes") or []:
+            src, dst = (v.get("source"), v.get("target")) if isinstance(v, dict) else (v.split(":")[0], v.split(":")[1])
+            if src and (src.startswith(".") or src.startswith("/")):  # bind mounts only, not named volumes
+                mounts[dst] = str((path.parent / src).resolve())
         replicas = int(((svc.get("deploy") or {}).get("replicas")) or 1)
         out[name] = ServiceDef(
             name=name, command=[str(c) for c in cmd], environment={k: str(v) for k, v in env.items()},
             depends_on=list(deps), local=bool(x.get("local", True)), replicas=replicas,
             ready=str(x.get("ready", "alive")), ready_timeout_s=float(x.get("ready_timeout_s", 60)),
-            service_name=str(x.get("service", name)),
+            service_name=str(x.get("service", name)), mounts=mounts, oneshot=bool(x.get("oneshot", False)),
         )
     return _toposort(out)
 
@@ -131,9 +138,18 @@ class Stack:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
+    @staticmethod
+    def _host_path(svc: ServiceDef, value: str) -> str:
+        """Map container paths of bind mounts to the host: ``/checkpoints/x`` and ``key=/checkpoints/x``."""
+        head, sep, tail = value.partition("=") if "=" in value and not value.startswith("/") else ("", "", value)
+        for dst, src in svc.mounts.items():
+            if tail == dst or tail.startswith(dst.rstrip("/") + "/"):
+                return head + sep + src + tail[len(dst):]
+        return value
+
     def _env(self, svc: ServiceDef) -> dict[str, str]:
         env = dict(os.environ)
-        env.update({k: v for k, v in svc.environment.items() if k not in BUS_ENV})
+        env.update({k: self._host_path(svc, v) for k, v in svc.environment.items() if k not in BUS_ENV})
         env.update(self.extra_env)
         env["EGOSTEER_ROBOT_ID"] = self.robot_id
         env["PYTHONUNBUFFERED"] = "1"
@@ -148,7 +164,7 @@ class Stack:
         return env
 
     def _command(self, svc: ServiceDef) -> list[str]:
-        cmd = list(svc.command)
+        cmd = [self._host_path(svc, c) for c in svc.command]
         if cmd and cmd[0] == "egosteer":
             # Run the console script of *this* interpreter's environment.
             cmd = [sys.executable, "-m", "services.cli", *cmd[1:]]
@@ -170,7 +186,17 @@ class Stack:
                     fh.close()
                     self.procs.append(Proc(svc.name, r, p, log_path))
                     say(f"[up] started {svc.name}{'' if r == 0 else f'.{r}'} (pid {p.pid}), log {log_path}")
-                if svc.environment.get("EGOSTEER_ZENOH_MODE") == "router":
+                if svc.oneshot:
+                    p = self.procs.pop()
+                    try:
+                        rc = p.popen.wait(svc.ready_timeout_s)
+                    except subprocess.TimeoutExpired:
+                        p.popen.kill()
+                        raise RuntimeError(f"{svc.name} did not finish within {svc.ready_timeout_s:.0f}s; see {p.log_path}")
+                    if rc != 0:
+                        raise ServiceDied(svc.name, rc, p.log_path, p.log_path.read_text(errors="replace")[-2000:])
+                    say(f"[up] {svc.name} done")
+                elif svc.environment.get("EGOSTEER_ZENOH_MODE") == "router":
                     if not wait_port(self.port, 15):
                         raise RuntimeError(f"router did not open {self.endpoint}; see {self.log_dir / (svc.name + '.log')}")
                     watcher = Node("launcher", BusConfig(connect=(self.endpoint,), robot_id=self.robot_id, shm=False))

@@ -23,8 +23,12 @@ def init(
     max_delay: Annotated[int, typer.Option(help="RTC delays the checkpoint accepts (0 = pre-training)")] = 5,
     seed: Annotated[int, typer.Option()] = 0,
     overwrite: Annotated[bool, typer.Option()] = False,
+    if_missing: Annotated[bool, typer.Option(help="do nothing if a checkpoint is already there")] = False,
 ) -> None:
     """Write a freshly initialised checkpoint (tiny configs only: the tokenizer is trained locally)."""
+    if if_missing and (out / "config.json").is_file():
+        typer.echo(f"{out} already holds a checkpoint; leaving it")
+        return
     from services.policy.model import build_model, default_transform, get_config, save_checkpoint
 
     cfg = get_config(config)

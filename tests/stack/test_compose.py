@@ -42,9 +42,12 @@ def test_stack_shape(compose):
     services = compose["services"]
     assert services["router"]["environment"]["EGOSTEER_ZENOH_MODE"] == "router"
     for name, svc in services.items():
+        if (svc.get("x-egosteer") or {}).get("oneshot"):
+            assert svc["restart"] == "no"
+            continue
         assert "healthcheck" in svc, f"{name} has no health check"
         if name != "router":
-            assert "router" in svc.get("depends_on", []), f"{name} must start after the router"
+            assert "router" in svc.get("depends_on", {}), f"{name} must start after the router"
             assert svc["environment"]["EGOSTEER_ZENOH_CONNECT"] == "tcp/router:7447"
     for gpu in ("policy", "trainer"):
         if gpu in services:
