@@ -256,6 +256,25 @@ def native_hand_boxes(native: dict, work_size: tuple[int, int], K_work: np.ndarr
     return out
 
 
+def reconstruct_video(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Components | None = None,
+                      K_native: np.ndarray | None = None):
+    """4D motion of a whole clip from its pixels alone, no gating (the accuracy benchmark's path).
+
+    Returns (MotionResult, Scan, K_work)."""
+    from services.curation.decode import probe
+
+    comps = comps or Components()
+    info = probe(path, cfg.work_long_side)
+    K_native = default_intrinsics(info.width, info.height, cfg.hfov_deg) if K_native is None else np.asarray(K_native)
+    K_work = scale_intrinsics(K_native, info.work_width / info.width, info.work_height / info.height)
+    if comps.detector is None:
+        comps.detector = make_detector(cfg.detector, cfg.detector_weights)
+    scan = scan_clip(path, cfg, comps, K_work)
+    hands = comps.hands.reconstruct(scan.dets, K_work)
+    anchor = hand_anchor_from(scan.dets, hands, scan.work_size)
+    return estimate_world_motion(hands, scan.traj, anchor, cfg.max_gap, cfg.smooth_window), scan, K_work
+
+
 # ----------------------------------------------------------------------------- one clip
 @dataclass
 class ClipResult:
