@@ -77,3 +77,34 @@ def test_liveliness_appears_and_vanishes_on_kill(node, router, robot_id):
     while ("peer", "peer-alive") in node.alive_services(timeout=0.3):
         assert time.monotonic() - t0 < 3.0, "token of a killed peer should vanish within the lease"
         time.sleep(0.05)
+
+
+def test_monitor_once_and_rerun_recording(router, robot_id, tmp_path, repo_root):
+    import os
+
+    rrd = tmp_path / "frames.rrd"
+    env = dict(os.environ, EGOSTEER_ZENOH_CONNECT=router, EGOSTEER_ROBOT_ID=robot_id)
+    mon = subprocess.Popen([sys.executable, "-m", "services.cli", "monitor", "--once", "--window", "4", "--rerun", str(rrd)],
+                           cwd=repo_root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    p = start_peer("frames", router, robot_id, 60)
+    p.wait(20)
+    out, err = mon.communicate(timeout=60)
+    assert mon.returncode == 0, err
+    assert "sim/camera/head/rgb" in out and "frame:rgb8" in out
+    assert rrd.exists() and rrd.stat().st_size > 10_000, "frames were logged to the Rerun recording"
+
+
+def test_echo_prints_decoded_messages(router, robot_id, repo_root):
+    import os
+
+    env = dict(os.environ, EGOSTEER_ZENOH_CONNECT=router, EGOSTEER_ROBOT_ID=robot_id)
+    echo = subprocess.Popen([sys.executable, "-m", "services.cli", "echo", "sim/joint_state", "--count", "3"],
+                            cwd=repo_root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    p = start_peer("pub", router, robot_id, 200)
+    out, err = echo.communicate(timeout=60)
+    p.kill()
+    lines = [line for line in out.splitlines() if "[JointState]" in line]
+    assert echo.returncode == 0 and len(lines) == 3, (out, err)
+    assert '"position"' in lines[0] and '"seq"' in lines[0]
