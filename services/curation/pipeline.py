@@ -36,6 +36,10 @@ from services.curation.postfilter import (PostFilterConfig, camera_stats, canoni
 from services.curation.prefilter import CameraGate, PrefilterConfig, Segment, hand_gate, segments_from_valid
 
 PIPELINE_VERSION = "egosmith-cpu-0.1"
+
+
+class Aborted(RuntimeError):
+    """The caller's progress callback asked to stop (a cancelled job, a lost lease)."""
 STAGES = ("decode", "prefilter", "motion", "label", "postfilter", "write")
 
 
@@ -168,7 +172,7 @@ def native_annotation_path(video: str) -> str | None:
 
 # ----------------------------------------------------------------------------- the pass
 def scan_clip(path: str, cfg: PipelineConfig, comps: Components, K_work: np.ndarray | None,
-              native_boxes: list[list[HandDetection]] | None = None) -> Scan:
+              native_boxes: list[list[HandDetection]] | None = None, progress=None) -> Scan:
     reader = VideoReader(path, cfg.work_long_side, max_frames=cfg.max_frames)
     info = reader.info
     wsize = (info.work_width, info.work_height)
@@ -184,6 +188,7 @@ def scan_clip(path: str, cfg: PipelineConfig, comps: Components, K_work: np.ndar
         tracker = comps.tracker_factory()
         tracker.reset(K_work, wsize)
     tm = Counter()
+    total = min(info.n_frames_header, cfg.max_frames) if cfg.max_frames else info.n_frames_header
     cam_ok, cam_frac, hand_ok, dets, jpegs = [], [], [], [], []
     pending: list = []
 
@@ -205,6 +210,8 @@ def scan_clip(path: str, cfg: PipelineConfig, comps: Components, K_work: np.ndar
                 tracker.step(gray, [x.box for x in d])
         tm["vo"] += time.perf_counter() - t1
         pending.clear()
+        if progress is not None and progress(len(dets), total) is False:
+            raise Aborted("stopped by the caller")
 
     t_wait = time.perf_counter()
     try:
@@ -304,8 +311,12 @@ def _rgb_from_jpegs(jpegs: list[bytes]) -> np.ndarray:
 
 
 def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Components | None = None,
-                clip_id: str | None = None, encode_rgb: bool = True) -> ClipResult:
-    """Run all stages on one clip. Never raises for bad input: the reason lands in the report."""
+                clip_id: str | None = None, encode_rgb: bool = True, progress=None) -> ClipResult:
+    """Run all stages on one clip. Never raises for bad input: the reason lands in the report.
+
+    ``progress(frames_done, frames_total)`` is called after every detector batch; returning False
+    raises :class:`Aborted` (the one exception this function lets through).
+    """
     t_start = time.perf_counter()
     comps = comps or Components()
     rep = Report()
@@ -345,7 +356,7 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
     pad = getattr(comps.detector, "box_pad", 0.15)
     nboxes = native_hand_boxes(native, (info.work_width, info.work_height), K_work, pad) if native is not None else None
     try:
-        scan = scan_clip(path, cfg, comps, K_work, nboxes)
+        scan = scan_clip(path, cfg, comps, K_work, nboxes, progress)
     except VideoError as e:
         rep.drop("decode", clip_id, f"no frames: {e}")
         clip_rec["reason"] = str(e)
