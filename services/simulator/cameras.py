@@ -5,7 +5,7 @@ y down, z forward), so ``R_world_cv = R_world_mj @ diag(1, -1, -1)``. MuJoCo ren
 frustum with square pixels from the vertical field of view, so ``fx = fy = (H / 2) / tan(fovy / 2)``
 and the principal point is the image centre, ``((W - 1) / 2, (H - 1) / 2)`` in OpenCV's convention
 (integer coordinates at pixel centres). Depth is planar (z along the optical axis, metres), as
-a RealSense reports it.
+a RealSense reports it, with 0 where the ray hits nothing.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ class CameraFrame:
 
     name: str
     rgb: np.ndarray  # (H, W, 3) uint8
-    depth: np.ndarray | None  # (H, W) float32, metres along the optical axis
+    depth: np.ndarray | None  # (H, W) float32, metres along the optical axis; 0 = no return
     K: np.ndarray  # (3, 3)
     T_c_w: np.ndarray  # (4, 4)
     time_ns: int
@@ -147,7 +147,9 @@ class CameraRenderer:
         # glFrustum's c and d, remapped the way MuJoCo's reversed-Z projection remaps them.
         c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
         d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
-        return np.ascontiguousarray((d / (z.astype(np.float64) + c)).astype(np.float32))
+        depth = (d / (z.astype(np.float64) + c)).astype(np.float32)
+        depth[z <= 0.0] = 0.0  # nothing hit (background): 0, as a RealSense reports "no return"
+        return np.ascontiguousarray(depth)
 
     def close(self) -> None:
         if self._gl is None:

@@ -27,6 +27,7 @@ from shared import robot
 
 DEFAULT_CONTROL_DT = 0.01
 SETTLE_TIME = 0.1  #: physics time run at reset so that objects rest before t = 0
+TIME_EPS = 1e-6  #: simulated time accumulates rounding error: 2500 x 0.002 s is 4.9999999 s
 HOME_NOISE = 0.02  #: rad, per arm joint, seeded: episodes do not all start from the same pose
 
 
@@ -79,7 +80,7 @@ class TaskState:
 
     @property
     def timed_out(self) -> bool:
-        return self.elapsed >= self.time_limit
+        return self.elapsed >= self.time_limit - TIME_EPS
 
     @property
     def done(self) -> bool:
@@ -254,7 +255,7 @@ class Simulator:
             self.stats.physics_warnings += w - self._warnings
             self._warnings = w
         ok, bad = task.success(world), task.failure(world)
-        return StepResult(data.time, ok, bad, ok or bad or data.time >= task.time_limit)
+        return StepResult(data.time, ok, bad, ok or bad or data.time >= task.time_limit - TIME_EPS)
 
     # ------------------------------------------------------------------ observation
     @property

@@ -14,7 +14,7 @@ import numpy as np
 
 
 def fmt(value: Any) -> str:
-    """MJCF attribute text: floats with 6 significant digits, sequences space-separated."""
+    """MJCF attribute text: floats with 12 significant digits (limits survive exactly), sequences space-separated."""
     if isinstance(value, str):
         return value
     if isinstance(value, bool):
@@ -23,7 +23,7 @@ def fmt(value: Any) -> str:
         return str(int(value))
     if isinstance(value, (float, np.floating)):
         v = float(value)
-        return "0" if v == 0.0 else f"{v:.6g}"
+        return "0" if v == 0.0 else f"{v:.12g}"
     if isinstance(value, (Iterable, np.ndarray)):
         return " ".join(fmt(v) for v in np.asarray(value, dtype=np.float64).ravel())
     raise TypeError(f"cannot format {value!r} as an MJCF attribute")

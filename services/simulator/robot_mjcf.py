@@ -109,7 +109,7 @@ THUMB_ROT_RANGE = (0.0, 1.55)
 THUMB_FLEX_RANGE = (0.0, 1.4)
 THUMB_COUPLING = 0.5
 HAND_KP = {"thumb_rot": 4.0, "thumb_flex": 4.0, "index": 3.0, "middle": 3.0, "ring": 3.0, "little": 3.0}
-HAND_FORCE = 1.5  #: actuator torque limit (N m): ~15 N at a fingertip
+HAND_FORCE = 1.2  #: actuator torque limit (N m): ~10 N at a fingertip, like the RY-H2
 HAND_ARMATURE = 0.002
 GRIP_FRICTION = (1.5, 0.02, 0.002)  #: sliding, torsional, rolling (condim 4: torsional friction resists spin)
 

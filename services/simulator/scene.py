@@ -46,10 +46,11 @@ class SceneBuilder:
                  table_rgba2: Sequence[float] | None = None, light_dir: Sequence[float] = (0.3, 0.2, -1.0)) -> None:
         self.root = ET.Element("mujoco", model="egosteer_tabletop")
         sub(self.root, "compiler", angle="radian", autolimits="true")
-        # implicitfast: stable with stiff position servos; elliptic cones + impratio reduce grasp slip.
+        # implicitfast: stable with stiff position servos; elliptic cones + impratio reduce grasp slip
+        # (impratio 10 made a standing can walk across the table in 1 of 60 scenes; 5 grasps as well).
         # Sleeping: resting, untouched objects drop out of collision and the solver until something
         # touches them (about 2x faster on a cluttered table; idle objects are the common case).
-        option = sub(self.root, "option", timestep=PHYSICS_DT, integrator="implicitfast", cone="elliptic", impratio=10,
+        option = sub(self.root, "option", timestep=PHYSICS_DT, integrator="implicitfast", cone="elliptic", impratio=5,
                      iterations=30, ls_iterations=10)
         sub(option, "flag", sleep="enable")
         sub(self.root, "size", memory="40M")

@@ -232,9 +232,11 @@ class CloseLaptop(Task):
         sub(base, "geom", name="laptop_keys", type="box", size=(hx * 0.6, hy * 0.85, 0.0008),
             pos=(-0.01, 0, hz + 0.0008), rgba="0.3 0.3 0.32 1", contype=0, conaffinity=0)
         lid = sub(base, "body", name="laptop_lid", pos=(hx, 0, hz))
-        self.start_angle = float(rng.uniform(1.35, 1.75))
-        sub(lid, "joint", name="laptop_hinge", type="hinge", axis="0 1 0", range=(0.0, 2.0), damping=0.08,
-            frictionloss=0.12, ref=0.0)
+        # Open past upright, resting against the hinge stop (a lid short of upright would fall shut:
+        # MuJoCo's friction loss is soft and creeps under gravity); the stop angle is randomised.
+        self.start_angle = float(rng.uniform(1.65, 1.85))
+        sub(lid, "joint", name="laptop_hinge", type="hinge", axis="0 1 0", range=(0.0, self.start_angle + 0.01),
+            damping=0.08, frictionloss=0.12)
         sub(lid, "geom", name="laptop_lid_geom", type="box", size=(hx, hy, 0.005), pos=(-hx, 0, 0.005), rgba=rgba,
             mass=0.3)
         sub(lid, "geom", name="laptop_screen", type="box", size=(hx * 0.85, hy * 0.88, 0.0008), pos=(-hx, 0, 0.0002),
