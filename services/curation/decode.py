@@ -94,10 +94,11 @@ class VideoReader:
     """
 
     def __init__(self, path: str, work_long_side: int | None = 960, prefetch: int = 16,
-                 max_frames: int | None = None) -> None:
+                 max_frames: int | None = None, start_frame: int = 0) -> None:
         self.info = probe(path, work_long_side)
         self.prefetch = prefetch
         self.max_frames = max_frames
+        self.start_frame = max(0, int(start_frame))
         self.decoded = 0
         self.error: str | None = None
 
@@ -106,6 +107,10 @@ class VideoReader:
         size = (self.info.work_width, self.info.work_height)
         resize = size != (self.info.width, self.info.height)
         i = 0
+        if self.start_frame:
+            # a work unit in the middle of a long video; frame indices stay relative to the unit,
+            # timestamps count from the start of the video
+            cap.set(cv2.CAP_PROP_POS_FRAMES, self.start_frame)
         try:
             while not stop.is_set():
                 if self.max_frames is not None and i >= self.max_frames:
@@ -115,7 +120,7 @@ class VideoReader:
                     break
                 if resize:
                     img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-                t_ns = int(round(i * 1e9 / self.info.fps))
+                t_ns = int(round((self.start_frame + i) * 1e9 / self.info.fps))
                 while not stop.is_set():
                     try:
                         q.put(Frame(i, t_ns, img), timeout=0.1)

@@ -27,6 +27,7 @@ SCHEMA = [
         report TEXT, created REAL NOT NULL, updated REAL NOT NULL)""",
     """CREATE TABLE IF NOT EXISTS units (
         unit_id TEXT PRIMARY KEY, job_id TEXT NOT NULL, idx INTEGER NOT NULL, source TEXT NOT NULL,
+        start_frame INTEGER NOT NULL DEFAULT 0, n_frames INTEGER,
         state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0, worker_id TEXT NOT NULL DEFAULT '',
         lease_expires REAL NOT NULL DEFAULT 0, frames_done INTEGER NOT NULL DEFAULT 0,
         frames_total INTEGER NOT NULL DEFAULT 0, stage TEXT NOT NULL DEFAULT 'queued',
@@ -45,6 +46,8 @@ class Lease:
     source: str
     attempts: int
     lease_expires: float
+    start_frame: int = 0
+    n_frames: int | None = None
 
 
 class JobStore:
@@ -94,7 +97,9 @@ class JobStore:
 
     # ------------------------------------------------------------------ jobs
     def create_job(self, job_id: str, dataset: str, quality: float, sources: list[str], options: dict,
-                   out_dir: str) -> None:
+                   out_dir: str, units: list[tuple[str, int, int | None]] | None = None) -> None:
+        """``units``: (source, start_frame, n_frames or None); default one unit per whole source."""
+        units = units if units is not None else [(s, 0, None) for s in sources]
         now = time.time()
         with self._lock:
             self._x("BEGIN")
@@ -102,9 +107,9 @@ class JobStore:
                 self._x("INSERT INTO jobs (job_id, dataset, quality, sources, options, out_dir, state, created, updated)"
                         " VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
                         (job_id, dataset, quality, json.dumps(sources), json.dumps(options), out_dir, now, now))
-                for i, src in enumerate(sources):
-                    self._x("INSERT INTO units (unit_id, job_id, idx, source, state, updated) VALUES (?, ?, ?, ?, 'queued', ?)",
-                            (f"{job_id}-u{i:05d}", job_id, i, src, now))
+                for i, (src, start, n) in enumerate(units):
+                    self._x("INSERT INTO units (unit_id, job_id, idx, source, start_frame, n_frames, state, updated) "
+                            "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?)", (f"{job_id}-u{i:05d}", job_id, i, src, start, n, now))
                 self._x("COMMIT")
             except Exception:
                 self._x("ROLLBACK")
@@ -172,7 +177,8 @@ class JobStore:
                 return None
             r = self._rows("SELECT * FROM units WHERE unit_id = ?", (uid,))[0]
             self._x("UPDATE jobs SET state = 'running', updated = ? WHERE job_id = ? AND state = 'queued'", (now, r["job_id"]))
-            return Lease(r["unit_id"], r["job_id"], r["source"], r["attempts"], r["lease_expires"])
+            return Lease(r["unit_id"], r["job_id"], r["source"], r["attempts"], r["lease_expires"], r["start_frame"],
+                         r["n_frames"])
 
     def heartbeat(self, unit_id: str, worker_id: str, lease_s: float, frames_done: int = 0, frames_total: int = 0,
                   stage: str = "") -> bool:

@@ -61,7 +61,8 @@ class PipelineConfig:
     label: LabelConfig | None = None
     instructions: list[str] | None = None  # job-given, used when no endpoint is configured
     use_native: bool = True
-    max_frames: int | None = None
+    max_frames: int | None = None  # frames of one work unit (None: to the end)
+    start_frame: int = 0  # where the unit starts in the video (long videos are split into units)
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -173,7 +174,7 @@ def native_annotation_path(video: str) -> str | None:
 # ----------------------------------------------------------------------------- the pass
 def scan_clip(path: str, cfg: PipelineConfig, comps: Components, K_work: np.ndarray | None,
               native_boxes: list[list[HandDetection]] | None = None, progress=None) -> Scan:
-    reader = VideoReader(path, cfg.work_long_side, max_frames=cfg.max_frames)
+    reader = VideoReader(path, cfg.work_long_side, max_frames=cfg.max_frames, start_frame=cfg.start_frame)
     info = reader.info
     wsize = (info.work_width, info.work_height)
     s = min(1.0, cfg.rgb_long_side / max(wsize)) if cfg.rgb_long_side else 1.0
@@ -188,7 +189,8 @@ def scan_clip(path: str, cfg: PipelineConfig, comps: Components, K_work: np.ndar
         tracker = comps.tracker_factory()
         tracker.reset(K_work, wsize)
     tm = Counter()
-    total = min(info.n_frames_header, cfg.max_frames) if cfg.max_frames else info.n_frames_header
+    left = max(0, info.n_frames_header - cfg.start_frame)
+    total = min(left, cfg.max_frames) if cfg.max_frames else left
     cam_ok, cam_frac, hand_ok, dets, jpegs = [], [], [], [], []
     pending: list = []
 
@@ -321,6 +323,8 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
     comps = comps or Components()
     rep = Report()
     clip_id = clip_id or ef.make_key(os.path.splitext(os.path.basename(path))[0])
+    if cfg.start_frame:
+        clip_id = ef.make_key(clip_id, f"f{cfg.start_frame:07d}")  # units of one long video stay distinct
     clip_rec: dict = {"clip": clip_id, "path": path, "verdict": "rejected", "segments": []}
     rep.clips.append(clip_rec)
     try:
@@ -340,6 +344,10 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
 
         try:
             native = load_egodex(npath)
+            a0 = cfg.start_frame
+            a1 = a0 + cfg.max_frames if cfg.max_frames else None
+            for k in ("T_w_c", "T_c_w", "kp_world", "confidence"):
+                native[k] = native[k][a0:a1]
         except Exception as e:  # a broken annotation file falls back to reconstruction
             clip_rec["native_error"] = f"{type(e).__name__}: {e}"
             native = None
@@ -488,7 +496,8 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
             key=key, K=K_rgb, T_c_w=d["T_c_w"], state=d["state"], action=actions_from_states(d["state"]),
             hand_valid=d["hand_valid"], timestamps_ns=np.round((np.arange(sg.start, sg.stop) - sg.start) * 1e9 / scan.fps).astype(np.int64),
             fps=scan.fps, instructions=lab.instructions, instruction_source=lab.source, language=language,
-            source={"dataset": cfg.dataset, "path": os.path.abspath(path), "clip": clip_id, "frames": [sg.start, sg.stop],
+            source={"dataset": cfg.dataset, "path": os.path.abspath(path), "clip": clip_id,
+                    "frames": [cfg.start_frame + sg.start, cfg.start_frame + sg.stop], "unit_frames": [sg.start, sg.stop],
                     "native_annotations": npath if native is not None else None},
             provenance={"pipeline": PIPELINE_VERSION, "detector": "native" if native is not None else getattr(comps.detector, "name", "?"),
                         "hands": "native" if native is not None else getattr(comps.hands, "name", "?"),
@@ -509,7 +518,7 @@ def curate_clip(path: str, cfg: PipelineConfig = PipelineConfig(), comps: Compon
     t0 = time.perf_counter()
     sha = file_sha256(path) if episodes else None
     for ep in episodes:
-        a, b = ep.source["frames"]
+        a, b = ep.source["unit_frames"]
         ep.provenance["input_sha256"] = sha
         if encode_rgb:
             ep.rgb_mp4 = ef.encode_mp4(_rgb_from_jpegs(scan.jpegs[a:b]), scan.fps)

@@ -48,6 +48,7 @@ class JobOptions(BaseModel):
     instructions: list[str] | None = Field(None, max_length=16)
     label_endpoint: str | None = Field(None, pattern=r"^https?://", max_length=512)
     label_model: str | None = Field(None, max_length=128)
+    unit_frames: int = Field(9000, ge=30, description="long videos are split into work units of this many frames")
 
 
 class JobRequest(BaseModel):
@@ -119,6 +120,33 @@ def resolve_sources(sources: list[str], roots: list[str]) -> list[str]:
     return list(dict.fromkeys(out))
 
 
+def split_units(files: list[str], unit_frames: int, max_frames: int | None) -> list[tuple[str, int, int | None]]:
+    """Work units: whole short videos, long ones in ``unit_frames`` pieces (memory and parallelism).
+
+    A segment that crosses a unit boundary is cut there; with 5-minute units that costs little.
+    Unreadable files stay one unit each so the worker reports why.
+    """
+    import cv2
+
+    out: list[tuple[str, int, int | None]] = []
+    for f in files:
+        if max_frames:
+            out.append((f, 0, max_frames))
+            continue
+        cap = cv2.VideoCapture(f)
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+        cap.release()
+        if n <= unit_frames * 1.5:
+            out.append((f, 0, None))
+            continue
+        starts = list(range(0, n, unit_frames))
+        if n - starts[-1] < unit_frames // 2 and len(starts) > 1:  # fold a short tail into the last unit
+            starts.pop()
+        for i, a in enumerate(starts):
+            out.append((f, a, (starts[i + 1] - a) if i + 1 < len(starts) else None))
+    return out
+
+
 def make_app(store: JobStore, settings: Settings) -> FastAPI:
     app = FastAPI(title="EgoSteer curation (EgoSmith)", version="1",
                   description="Curate egocentric videos into training episodes: jobs, progress, reports.")
@@ -136,7 +164,7 @@ def make_app(store: JobStore, settings: Settings) -> FastAPI:
         out["progress"] = store.progress(job["job_id"])
         out["n_sources"] = len(job["sources"])
         if units:
-            out["units"] = [{k: u[k] for k in ("unit_id", "source", "state", "attempts", "worker_id", "stage",
+            out["units"] = [{k: u[k] for k in ("unit_id", "source", "start_frame", "n_frames", "state", "attempts", "worker_id", "stage",
                                                  "frames_done", "frames_total", "error")} for u in store.units(job["job_id"])]
         return out
 
@@ -152,7 +180,8 @@ def make_app(store: JobStore, settings: Settings) -> FastAPI:
             raise HTTPException(e.code, str(e)) from None
         job_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:8]
         out_dir = os.path.join(os.path.realpath(settings.out_root), job_id)
-        store.create_job(job_id, req.dataset, req.quality, files, req.options.model_dump(), out_dir)
+        store.create_job(job_id, req.dataset, req.quality, files, req.options.model_dump(), out_dir,
+                         split_units(files, req.options.unit_frames, req.options.max_frames))
         return view(store.get_job(job_id) or {}, units=False)
 
     @app.get("/v1/jobs")
@@ -207,6 +236,7 @@ class Coordinator:
         self.publish(job_id=ls.job_id, unit_id=ls.unit_id, worker_id=worker, stage="queued",
                      message=f"leased (attempt {ls.attempts})")
         return {"unit": {"unit_id": ls.unit_id, "job_id": ls.job_id, "source": ls.source, "attempt": ls.attempts,
+                         "start_frame": ls.start_frame, "n_frames": ls.n_frames,
                          "lease_s": self.settings.lease_s, "dataset": job.get("dataset"), "quality": job.get("quality"),
                          "options": job.get("options", {}), "staging_dir": os.path.join(job.get("out_dir", ""), ".staging")}}
 

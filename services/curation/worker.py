@@ -42,8 +42,9 @@ def pipeline_config(unit: dict):
     kw: dict[str, Any] = {}
     if o.get("hfov_deg"):
         kw["hfov_deg"] = float(o["hfov_deg"])
+    n = unit.get("n_frames") or o.get("max_frames")
     return PipelineConfig(dataset=unit.get("dataset") or "default", work_long_side=int(o.get("work_long_side", 960)),
-                          max_frames=o.get("max_frames"), prefilter=pre, use_native=bool(o.get("use_native", True)),
+                          max_frames=n, start_frame=int(unit.get("start_frame") or 0), prefilter=pre, use_native=bool(o.get("use_native", True)),
                           instructions=o.get("instructions"), label=label, **kw)
 
 

@@ -131,3 +131,25 @@ def test_resolve_sources_expands_folders_once(env):
     root, _, _, _, _ = env
     files = resolve_sources([str(root), str(root / "a.mp4"), "sub/b.mp4"], [str(root)])
     assert [os.path.basename(f) for f in files] == ["a.mp4", "b.mp4"]
+
+
+def test_long_videos_are_split_into_units(tmp_path):
+    from services.curation.service import split_units
+
+    long = write_clip(tmp_path / "long.mp4", 100)
+    short = write_clip(tmp_path / "short.mp4", 40)
+    units = split_units([str(long), str(short)], unit_frames=30, max_frames=None)
+    assert units == [(str(long), 0, 30), (str(long), 30, 30), (str(long), 60, None), (str(short), 0, None)]
+    assert split_units([str(long)], 30, 12) == [(str(long), 0, 12)]
+
+
+def test_a_unit_in_the_middle_of_a_video(tmp_path):
+    """Frame ranges, keys and timestamps of a unit that starts at frame 30."""
+    from services.curation.fakes import FakeDetector
+    from services.curation.pipeline import Components, PipelineConfig, curate_clip
+
+    clip = write_clip(tmp_path / "long.mp4", 70)
+    res = curate_clip(str(clip), PipelineConfig(start_frame=30, max_frames=30), Components(detector=FakeDetector()))
+    assert res.report.stages["decode"].frames_in == 30
+    ep = res.episodes[0]
+    assert ep.source["frames"] == [30, 60] and "f0000030" in ep.key and len(ep) == 30
