@@ -260,7 +260,13 @@ class Simulator:
     # ------------------------------------------------------------------ observation
     @property
     def time(self) -> float:
+        """Simulated seconds since the episode started."""
         return float(self._require()[1].time)
+
+    @property
+    def steps(self) -> int:
+        """Control steps since the episode started."""
+        return self._step
 
     def joint_state(self) -> JointState:
         _, data, _, _ = self._require()
