@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.simulator.mjcf import fmt, mat_to_quat, sub
+from services.simulator.mjcf import mat_to_quat, sub
 from shared import robot
 
 SIDES = ("left", "right")
@@ -358,5 +358,5 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
 
 __all__ = [
     "CAMERA_SPECS", "CameraSpec", "DEFAULT_IMAGE_SIZE", "HOME_ARM_Q", "HUMAN_HAND_LENGTH", "ROBOT_HAND_LENGTH",
-    "TABLE_HEIGHT", "WRIST_FORWARD_SHIFT", "add_defaults", "add_robot", "joint_limits", "thumb_sign", "fmt",
+    "TABLE_HEIGHT", "WRIST_FORWARD_SHIFT", "add_defaults", "add_robot", "grasp_point", "joint_limits", "thumb_sign",
 ]

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from services.simulator import robot_mjcf as rm
-from services.simulator.mjcf import fmt, sub, to_string, yaw_quat
+from services.simulator.mjcf import sub, to_string, yaw_quat
 
 PHYSICS_DT = 0.002  #: 500 Hz (paper/DESIGN.md)
 OBJECT_FRICTION = (1.0, 0.01, 0.0005)
@@ -255,4 +255,4 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return quat_multiply(a, b)
 
 
-__all__ = ["ObjectInfo", "PHYSICS_DT", "SceneBuilder", "fmt"]
+__all__ = ["ObjectInfo", "PHYSICS_DT", "SceneBuilder"]

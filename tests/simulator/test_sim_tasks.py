@@ -85,6 +85,8 @@ def test_instructions_three_levels_and_privileged_info(sim_norender, name):
         assert len(texts) >= 2 and len(set(texts)) == len(texts)
         for t in texts:
             assert t[0].isupper() and t.endswith(".") and len(t.split()) < limits[level], t
+            # the labelling prompt's vocabulary rule: no 'robot', 'gripper', 'finger', 'human'
+            assert not any(w in t.lower() for w in ("robot", "gripper", "finger", "human")), t
     assert sim.instruction in ins.all()
     hand = sim.task.hand
     if hand in ("left", "right"):  # a hand-specific task names its hand at every level

@@ -19,7 +19,6 @@ import numpy as np
 
 from services.simulator import robot_mjcf as rm
 from services.simulator.scene import ObjectInfo, SceneBuilder
-from shared.geometry import quat_to_matrix
 
 SIDES = ("left", "right")
 
@@ -279,7 +278,3 @@ class Task(ABC):
     @staticmethod
     def table_z() -> float:
         return rm.TABLE_HEIGHT
-
-
-def rotation_quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    return quat_to_matrix(q)

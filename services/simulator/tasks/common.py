@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.simulator import robot_mjcf as rm
 from services.simulator.scene import SceneBuilder
 
 #: Named colours that are easy to tell apart in a 320x240 image.
@@ -181,7 +180,3 @@ def location_phrase(xy: Sequence[float]) -> str:
 
 def hand_phrase(side: str) -> str:
     return {"left": "the left hand", "right": "the right hand", "both": "both hands"}.get(side, "one hand")
-
-
-def table_top() -> float:
-    return rm.TABLE_HEIGHT

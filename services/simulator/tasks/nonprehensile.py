@@ -187,7 +187,7 @@ class PressButton(Task):
                 f"Use {h} to push the {b}, not the other two buttons.",
             ),
             sequential=(
-                f"Move {h} above the {b}, press it down with the fingertips, then lift the hand away.",
+                f"Move {h} above the {b}, press it straight down, then lift the hand away.",
                 f"Reach toward the panel with {h}, push the {b} until it clicks, and release.",
             ),
         )
@@ -272,7 +272,7 @@ class CloseLaptop(Task):
             ),
             sequential=(
                 "Reach to the top edge of the laptop screen, pull it forward past upright, then press it down flat.",
-                "Hook the fingertips over the lid's top edge, tilt the lid toward the keyboard, and push it shut.",
+                "Hook over the top edge of the lid, tilt the lid toward the keyboard, and push it shut.",
             ),
         )
 
@@ -368,7 +368,7 @@ class OpenDrawer(Task):
                 f"Use {h} to slide the {dr} of the cabinet out; keep the other drawer closed.",
             ),
             sequential=(
-                f"Reach {h} to the handle of the {dr}, hook the fingers behind it, and pull it toward the body.",
+                f"Reach {h} to the handle of the {dr}, hook behind it, and pull the drawer toward the body.",
                 f"Grasp the handle of the {dr} with {h}, pull the drawer out, and let go.",
             ),
         )

@@ -5,8 +5,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
-
 from services.simulator.scene import SceneBuilder
 from services.simulator.tasks.base import Category, Instructions, Task, TouchLog, World, tilt, world_point_in
 from services.simulator.tasks.common import (
