@@ -49,6 +49,7 @@ def _curate(args: tuple[str, int]) -> dict:
     path, long_side = args
     from services.curation.pipeline import Components, PipelineConfig, curate_clip
 
+    cv2.setNumThreads(1)  # as a worker runs: one core each, scale out with processes
     comps = _curate.comps if hasattr(_curate, "comps") else Components()
     _curate.comps = comps
     t0 = time.perf_counter()

@@ -49,7 +49,7 @@ def pipeline_config(unit: dict):
 
 
 class CurationWorkerService(_ServiceBase):  # type: ignore[misc,valid-type]
-    """Options: heartbeat_s (1.0), idle_s (0.5), debug_frame_delay_s (0: a test knob that slows a unit)."""
+    """Options: heartbeat_s (1.0), idle_s (0.5), cv_threads (1), debug_frame_delay_s (0: a test knob that slows a unit)."""
 
     name = "curation-worker"
 
@@ -58,6 +58,10 @@ class CurationWorkerService(_ServiceBase):  # type: ignore[misc,valid-type]
         self.heartbeat_s = float(options.get("heartbeat_s", 1.0))
         self.idle_s = float(options.get("idle_s", 0.5))
         self.delay = float(options.get("debug_frame_delay_s", 0.0))
+        import cv2
+
+        # one worker = about one core (the decode thread overlaps with it); scale out with processes
+        cv2.setNumThreads(int(options.get("cv_threads", 1)))
         self.current: dict | None = None
         self.done = 0
         self.failed = 0
