@@ -69,6 +69,20 @@ services:
     x-egosteer:
       ready: alive
 
+  simulator:
+    <<: *image
+    command: ["egosteer", "run", "simulator", "--set", "task=pick_up_object", "--set", "width=320", "--set", "height=240"]
+    environment:
+      <<: *bus-env
+      MUJOCO_GL: egl
+      PYOPENGL_PLATFORM: egl
+    depends_on: [router]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "simulator"]
+    x-egosteer:
+      ready: alive
+
   # Writes the policy checkpoint the stack serves, if it is not there yet (an init step).
   checkpoint:
     <<: *image

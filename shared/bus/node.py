@@ -202,23 +202,27 @@ class Node:
         """Serve :class:`RpcRequest` -> :class:`RpcReply`; bad requests get an error reply, not silence."""
 
         def on_query(query: Any) -> None:
-            topic = str(query.key_expr)
-            try:
-                if query.payload is None:
-                    req = RpcRequest(method="status")
-                else:
-                    req = codec.decode(query.payload.to_bytes(), RpcRequest)
-            except codec.DecodeError as e:
-                self.rejects.reject(topic, e)
-                query.reply(query.key_expr, codec.encode(RpcReply(ok=False, error=f"bad request: {e}")))
-                return
-            try:
-                reply = handler(req)
-            except Exception as e:  # noqa: BLE001
-                self.handler_errors[topic] += 1
-                log.exception("rpc %s.%s failed", key, req.method)
-                reply = RpcReply(ok=False, error=f"{type(e).__name__}: {e}")
-            query.reply(query.key_expr, codec.encode(reply))
+            # ``with query`` finalises the query right after the reply: if anything kept a
+            # reference alive (e.g. an exception traceback held by a log handler), the caller
+            # would otherwise wait for its timeout instead of getting the error reply.
+            with query:
+                topic = str(query.key_expr)
+                try:
+                    if query.payload is None:
+                        req = RpcRequest(method="status")
+                    else:
+                        req = codec.decode(query.payload.to_bytes(), RpcRequest)
+                except codec.DecodeError as e:
+                    self.rejects.reject(topic, e)
+                    query.reply(query.key_expr, codec.encode(RpcReply(ok=False, error=f"bad request: {e}")))
+                    return
+                try:
+                    reply = handler(req)
+                except Exception as e:  # noqa: BLE001
+                    self.handler_errors[topic] += 1
+                    log.error("rpc %s.%s failed: %s: %s", key, req.method, type(e).__name__, e)
+                    reply = RpcReply(ok=False, error=f"{type(e).__name__}: {e}")
+                query.reply(query.key_expr, codec.encode(reply))
 
         q = self.session.declare_queryable(key, on_query)
         self._entities.append(q)

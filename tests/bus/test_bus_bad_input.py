@@ -74,3 +74,26 @@ def test_monitor_service_survives_garbage_on_every_topic(spawn, node):
     drops = [line for line in log.splitlines() if "dropping message" in line]
     # logged once per (topic, cause), not once per message
     assert len(drops) == len(set(line.split("dropping message on ", 1)[1].split(")")[0] for line in drops))
+
+
+def test_simulator_survives_garbage_joint_commands(spawn, node):
+    """The robot's command input: garbage and NaN never reach the physics; a good command still does."""
+    with spawn("simulator", {"render": "false", "task": "pick_up_object"}) as (proc, _):
+        key = node.topics.joint_command
+        for data in garbage_payloads().values():
+            for _ in range(3):
+                node.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+        good = node.publisher(key, JointCommand)
+        before = node.rpc(node.topics.rpc("simulator"), "status").result["details"]
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            good.put(JointCommand(position=np.zeros(26)))
+            status = node.rpc(node.topics.rpc("simulator"), "status").result
+            if status["details"].get("commands_received", 0) > before.get("commands_received", 0):
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None
+        assert status["state"] == "running"
+        rejects = status["rejects"]
+        assert rejects.get("msgpack", 0) >= 6 and rejects.get("shape", 0) >= 3 and rejects.get("oversize", 0) >= 3
+        assert status["details"]["commands_received"] > before.get("commands_received", 0)

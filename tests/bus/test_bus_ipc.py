@@ -108,3 +108,19 @@ def test_echo_prints_decoded_messages(router, robot_id, repo_root):
     lines = [line for line in out.splitlines() if "[JointState]" in line]
     assert echo.returncode == 0 and len(lines) == 3, (out, err)
     assert '"position"' in lines[0] and '"seq"' in lines[0]
+
+
+def test_failing_rpc_answers_with_an_error_at_once(node):
+    from shared.schemas import RpcReply
+
+    def handler(req):
+        if req.method == "boom":
+            raise RuntimeError("kaput")
+        return RpcReply(ok=True)
+
+    node.queryable(node.topics.rpc("local"), handler)
+    t0 = time.monotonic()
+    reply = node.rpc(node.topics.rpc("local"), "boom", timeout=5)
+    assert not reply.ok and "kaput" in reply.error
+    assert time.monotonic() - t0 < 2.0
+    assert node.handler_errors
