@@ -83,6 +83,45 @@ services:
     x-egosteer:
       ready: alive
 
+  # EgoSmith curation: the job API (HTTP on 8088, leases over Zenoh) and horizontally scaled workers.
+  #   curl -H "Authorization: Bearer $EGOSTEER_CURATION_TOKENS" -X POST localhost:8088/v1/jobs \
+  #        -d '{"sources": ["egodex"], "dataset": "egodex", "quality": 8}'
+  curation-api:
+    <<: *image
+    command: ["egosteer", "run", "curation-api", "--set", "roots=/data/raw", "--set", "out_root=/data/curated",
+              "--set", "db=sqlite:////data/curation-jobs.db", "--set", "host=${EGOSTEER_HTTP_HOST:-0.0.0.0}",
+              "--set", "port=8088"]
+    environment:
+      <<: *bus-env
+      EGOSTEER_CURATION_TOKENS: ${EGOSTEER_CURATION_TOKENS:-change-me}
+    volumes:
+      - ./data:/data
+    ports:
+      - "127.0.0.1:8088:8088"
+    depends_on: [router]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "curation-api"]
+    x-egosteer:
+      ready: alive
+
+  curation-worker:
+    <<: *image
+    command: ["egosteer", "run", "curation-worker"]
+    environment:
+      <<: *bus-env
+    volumes:
+      - ./data:/data
+    depends_on: [router, curation-api]
+    deploy:
+      replicas: 1
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "curation-worker"]
+    x-egosteer:
+      ready: alive
+      ready_timeout_s: 120
+
   # Writes the policy checkpoint the stack serves, if it is not there yet (an init step).
   checkpoint:
     <<: *image

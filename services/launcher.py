@@ -10,6 +10,7 @@ with ``--only``. A service that dies stops the stack with a clear message and a 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -41,9 +42,20 @@ class ServiceDef:
     oneshot: bool = False  # runs to completion before its dependents start (an init step)
 
 
+#: Values the local stack gives compose variables (``${VAR:-default}``) unless the environment sets them.
+LOCAL_DEFAULTS = {"EGOSTEER_HTTP_HOST": "127.0.0.1"}
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}")
+
+
+def interpolate(text: str, env: dict[str, str] | None = None) -> str:
+    """Compose-style ``${VAR}`` / ``${VAR:-default}`` substitution (what docker compose does)."""
+    env = {**LOCAL_DEFAULTS, **os.environ, **(env or {})}
+    return _VAR.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), text)
+
+
 def load_stack(path: Path = COMPOSE_FILE) -> dict[str, ServiceDef]:
     """Parse compose.yaml into service definitions (in dependency order)."""
-    doc = yaml.safe_load(path.read_text())
+    doc = yaml.safe_load(interpolate(path.read_text()))
     out: dict[str, ServiceDef] = {}
     for name, svc in (doc.get("services") or {}).items():
         cmd = svc.get("command")

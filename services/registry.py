@@ -13,6 +13,8 @@ SERVICES: dict[str, str] = {
     "monitor": "services.monitor.monitor:MonitorService",
     "policy": "services.policy.server:PolicyService",
     "simulator": "services.simulator.service:SimulatorService",
+    "curation-api": "services.curation.service:CurationAPIService",
+    "curation-worker": "services.curation.worker:CurationWorkerService",
 }
 
 

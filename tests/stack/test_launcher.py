@@ -81,3 +81,20 @@ def test_dead_service_stops_the_stack_with_a_clear_message(repo_root, tmp_path):
     finally:
         stack.stop()
     assert all(p.popen.poll() is not None for p in stack.procs)
+
+
+def test_scale_runs_replicas(repo_root, tmp_path):
+    from shared.bus.config import BusConfig
+    from shared.bus.node import Node
+
+    stack = make_stack(only=["curation-worker"], scale={"curation-worker": 2}, port=free_port(), log_dir=tmp_path,
+                       extra_env={"EGOSTEER_CURATION_TOKENS": "t0ken"})
+    assert list(stack.services) == ["router", "curation-api", "curation-worker"]
+    stack.start(lambda *_: None)
+    try:
+        with Node("t", BusConfig(connect=(stack.endpoint,), robot_id=stack.robot_id)) as node:
+            workers = [i for s, i in node.alive_services() if s == "curation-worker"]
+            assert len(workers) == 2
+    finally:
+        stack.stop()
+    assert (tmp_path / "curation-worker.1.log").exists()
