@@ -22,16 +22,21 @@ FIXED = {  # fields whose validity depends on other fields or on geometry
 
 
 def _array(spec: ArraySpec, fill_none: int = 3) -> st.SearchStrategy:
+    """Arrays from a drawn seed and scale: property-based without hypothesis drawing every element
+    (a (32, 48) chunk element by element exceeds its data budget)."""
     shape = tuple(s if s is not None else fill_none for s in spec.shape)
     dt = np.dtype(spec.dtype)
-    if dt.kind == "f":
-        elem = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False, width=32 if dt.itemsize == 4 else 64)
-    elif dt.kind == "b":
-        elem = st.booleans()
-    else:
-        elem = st.integers(0, 255)
-    n = int(np.prod(shape))
-    return st.lists(elem, min_size=n, max_size=n).map(lambda v: np.array(v, dtype=dt).reshape(shape))
+
+    def make(args: tuple[int, float]) -> np.ndarray:
+        seed, scale = args
+        rng = np.random.default_rng(seed)
+        if dt.kind == "f":
+            return (rng.standard_normal(shape) * scale).astype(dt)
+        if dt.kind == "b":
+            return rng.random(shape) < 0.5
+        return rng.integers(0, 256, shape).astype(dt)
+
+    return st.tuples(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 1e-6, 1.0, 1e3])).map(make)
 
 
 def strategy_for(annotation: Any) -> st.SearchStrategy:
