@@ -1,0 +1,1 @@
+"""Evaluation in simulation: randomized seeded trials, success tables, steerability, RTC ablation."""

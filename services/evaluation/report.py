@@ -1,0 +1,102 @@
+"""Trial records and the results tables (per task and per category, like the paper's tables)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class Trial:
+    task: str
+    category: str
+    seed: int
+    success: bool
+    progress: float
+    time_to_success_s: float | None
+    reason: str  # success | timeout | failure | error
+    instruction: str = ""
+    instruction_kind: str = "template"  # template | unseen_paraphrase
+    right_object: bool | None = None  # None: the scene had no look-alike to confuse
+    wrong_objects_moved: list[str] = field(default_factory=list)
+    error: str = ""
+    interventions: int = 0
+    wall_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _mean(xs: list[float]) -> float:
+    return sum(xs) / len(xs) if xs else float("nan")
+
+
+def summarize(trials: list[Trial]) -> dict[str, Any]:
+    """Success rate per task and per category, average progress, time to success, steerability."""
+    by_task: dict[str, list[Trial]] = defaultdict(list)
+    for t in trials:
+        by_task[t.task].append(t)
+
+    def block(ts: list[Trial]) -> dict[str, Any]:
+        succ = [t for t in ts if t.success]
+        steer = [t.right_object for t in succ if t.right_object is not None]
+        return {
+            "trials": len(ts),
+            "successes": len(succ),
+            "success_rate": len(succ) / len(ts) if ts else float("nan"),
+            "avg_progress": _mean([t.progress for t in ts]),
+            "time_to_success_s": _mean([t.time_to_success_s for t in succ if t.time_to_success_s is not None]),
+            "right_object_rate": _mean([float(x) for x in steer]) if steer else None,
+            "errors": sum(t.reason == "error" for t in ts),
+        }
+
+    tasks = {name: {"category": ts[0].category, **block(ts)} for name, ts in sorted(by_task.items())}
+    cats: dict[str, list[Trial]] = defaultdict(list)
+    for t in trials:
+        cats[t.category].append(t)
+    categories = {c: block(ts) for c, ts in sorted(cats.items())}
+    unseen = [t for t in trials if t.instruction_kind == "unseen_paraphrase"]
+    return {
+        "tasks": tasks,
+        "categories": categories,
+        "overall": block(trials),
+        "average_task_success": _mean([v["success_rate"] for v in tasks.values()]),
+        "unseen_paraphrases": block(unseen) if unseen else None,
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f}%"
+
+
+def _num(x: float | None, fmt: str = "{:.1f}") -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
+
+
+def markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
+    lines = [f"### {title}", "", "| task | category | success | avg progress | time to success (s) | right object | errors |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in summary["tasks"].items():
+        lines.append(f"| `{name}` | {r['category']} | {r['successes']}/{r['trials']} ({_pct(r['success_rate'])}) | "
+                     f"{_pct(r['avg_progress'])} | {_num(r['time_to_success_s'])} | {_pct(r['right_object_rate'])} | {r['errors']} |")
+    lines += ["", "| category | success | avg progress |", "|---|---|---|"]
+    for c, r in summary["categories"].items():
+        lines.append(f"| {c} | {_pct(r['success_rate'])} ({r['successes']}/{r['trials']}) | {_pct(r['avg_progress'])} |")
+    o = summary["overall"]
+    lines += ["", f"Average task success: **{_pct(summary['average_task_success'])}**; overall {o['successes']}/{o['trials']}; "
+              f"right object when successful: {_pct(o['right_object_rate'])}."]
+    if summary.get("unseen_paraphrases"):
+        u = summary["unseen_paraphrases"]
+        lines.append(f"Unseen paraphrases: {_pct(u['success_rate'])} ({u['successes']}/{u['trials']}).")
+    return "\n".join(lines) + "\n"
+
+
+def write(out_dir: Path, trials: list[Trial], summary: dict[str, Any], title: str = "Evaluation") -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    js = out_dir / "results.json"
+    md = out_dir / "results.md"
+    js.write_text(json.dumps({"summary": summary, "trials": [asdict(t) for t in trials]}, indent=1, default=str))
+    md.write_text(markdown(summary, title))
+    return js, md
