@@ -235,7 +235,7 @@ def _mount_subapps() -> None:
 
     for name, module in (("sim", "services.simulator.cli"), ("teleop", "services.teleop.cli"),
                          ("curate", "services.curation.cli"), ("train", "services.trainer.cli"),
-                         ("policy", "services.policy.cli"), ("eval", "services.evaluation.cli")):
+                         ("policy", "services.policy.cli")):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:
@@ -243,6 +243,10 @@ def _mount_subapps() -> None:
                 continue
             raise
         app.add_typer(mod.app, name=name)
+    from services.evaluation.cli import eval_command  # typer only at import; the work imports lazily
+
+    if not any((c.name == "eval") for c in app.registered_commands):
+        app.command("eval")(eval_command)
 
 
 def main() -> None:

@@ -1,0 +1,50 @@
+"""``egosteer eval``: seeded trials per task, results table in markdown and JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def eval_command(
+    checkpoint: Annotated[Path, typer.Option(help="checkpoint directory")],
+    tasks: Annotated[str, typer.Option(help="comma-separated task names (see `egosteer sim tasks`)")],
+    trials: Annotated[int, typer.Option(help="trials per task")] = 20,
+    seed0: Annotated[int, typer.Option(help="first seed; trial i uses seed0 + i")] = 10_000,
+    latency_steps: Annotated[int, typer.Option(help="simulated inference latency in action steps (= RTC delay)")] = 4,
+    out: Annotated[Path, typer.Option(help="results directory (results.md, results.json)")] = Path("runs/eval"),
+    videos: Annotated[bool, typer.Option(help="write a head-camera video per trial")] = False,
+    width: Annotated[int, typer.Option(help="render width")] = 160,
+    height: Annotated[int, typer.Option(help="render height")] = 120,
+) -> None:
+    """Evaluate a checkpoint in simulation (in one process, faster than real time)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator
+    from services.evaluation.report import markdown, write
+
+    names = [t.strip() for t in tasks.split(",") if t.strip()]
+    cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
+                     video_dir=out / "videos" if videos else None)
+    console = Console()
+    try:
+        ev = Evaluator(checkpoint, cfg)
+    except EvalError as e:
+        console.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console) as bar:
+        job = bar.add_task("trials", total=len(names) * trials)
+        ok = {"n": 0}
+
+        def tick(tr) -> None:
+            ok["n"] += tr.success
+            bar.update(job, advance=1, description=f"{tr.task} seed {tr.seed}: {tr.reason} ({ok['n']} ok)")
+
+        results, summary = ev.run(progress=tick)
+    js, md = write(out, results, summary, title=f"Evaluation of {checkpoint}")
+    console.print(markdown(summary, title=f"Evaluation of {checkpoint}"))
+    console.print(f"wrote {md} and {js}")

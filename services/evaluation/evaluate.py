@@ -1,0 +1,199 @@
+"""``egosteer eval``: seeded randomized trials per task with a checkpoint driving the robot.
+
+In one process (the default) every trial runs the same cores as the live stack (simulator,
+controller, arbiter with the RTC executor, the policy runtime) on simulated time, with inference
+latency simulated as ``latency_steps`` action steps, so it is faster than real time and every count
+is reproducible from (checkpoint, task, seed). A trial that crashes is recorded as an error with
+its reason and the evaluation goes on.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.evaluation.report import Trial, summarize
+from shared.layout import STATE_DIM
+
+DEPLOY_DELAY = 4
+MOVED_M = 0.03  # a look-alike displaced by more than this was handled instead of (or with) the target
+
+
+class EvalError(ValueError):
+    """Refused before any trial runs (unknown task, incompatible checkpoint)."""
+
+
+@dataclass
+class EvalConfig:
+    tasks: Sequence[str]
+    trials: int = 20
+    seed0: int = 10_000  # evaluation seeds never overlap the default demonstration seeds (0..)
+    latency_steps: int = DEPLOY_DELAY
+    image_size: tuple[int, int] = (160, 120)
+    instruction_level: int | None = None
+    paraphrase: Callable[[str, str, int], str] | None = None  # (task, instruction, seed) -> unseen paraphrase
+    video_dir: Path | None = None
+    num_steps: int | None = None
+
+
+def check_tasks(tasks: Sequence[str]) -> list[str]:
+    from services.simulator.tasks import TASKS
+
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise EvalError(f"unknown task(s) {unknown}; valid tasks: {', '.join(sorted(TASKS))}")
+    return list(tasks)
+
+
+def check_checkpoint(checkpoint: Path | str, delay: int) -> dict[str, Any]:
+    """Refuse a checkpoint built for another action layout or not trained for the deployment delay."""
+    import json
+
+    cfg_path = Path(checkpoint) / "config.json"
+    if not cfg_path.is_file():
+        raise EvalError(f"{checkpoint} is not a checkpoint directory (no config.json)")
+    cfg = json.loads(cfg_path.read_text())
+    flat = json.dumps(cfg)
+    action_dim = _find(cfg, "action_dim")
+    if action_dim is not None and int(action_dim) != STATE_DIM:
+        raise EvalError(f"checkpoint predicts {action_dim}-D actions; this robot's layout is {STATE_DIM}-D")
+    max_delay = _find(cfg, "train_max_delay")
+    if max_delay is not None and int(max_delay) < delay:
+        raise EvalError(f"checkpoint was trained for delays up to {max_delay}; evaluation runs at delay {delay} "
+                        "(post-train with d ~ U{0..5}, or pass --latency-steps)")
+    return {"config": cfg, "bytes": len(flat)}
+
+
+def _find(d: Any, key: str) -> Any:
+    if isinstance(d, dict):
+        if key in d:
+            return d[key]
+        for v in d.values():
+            r = _find(v, key)
+            if r is not None:
+                return r
+    return None
+
+
+def _lookalikes(priv: dict[str, Any]) -> list[str]:
+    """Objects that share the kind or the colour of a target: the ones only language can rule out."""
+    roles = priv.get("roles", {})
+    objs = priv.get("objects", {})
+    targets = [v for k, v in roles.items() if isinstance(v, str) and v in objs and k != "receptacle"]
+    out = []
+    for name, o in objs.items():
+        if name in roles.values():
+            continue
+        for t in targets:
+            if o.get("kind") == objs[t].get("kind") or (o.get("color") and o.get("color") == objs[t].get("color")):
+                out.append(name)
+                break
+    return out
+
+
+def right_object(priv0: dict[str, Any], priv1: dict[str, Any]) -> tuple[bool | None, list[str]]:
+    looks = _lookalikes(priv0)
+    if not looks:
+        return None, []
+    moved = [n for n in looks if np.linalg.norm(np.subtract(priv1["objects"][n]["pos"], priv0["objects"][n]["pos"])) > MOVED_M]
+    return not moved, moved
+
+
+class Evaluator:
+    """Holds one robot stack and one policy runtime across trials."""
+
+    def __init__(self, checkpoint: Path | str, config: EvalConfig, runtime: Any | None = None):
+        check_tasks(config.tasks)
+        check_checkpoint(checkpoint, config.latency_steps)
+        from services.evaluation.drivers import InProcessPolicy
+        from services.teleop.stack import RobotStack
+
+        if runtime is None:
+            import torch
+
+            from services.policy.runtime import PolicyRuntime
+
+            torch.set_num_threads(1)
+            runtime = PolicyRuntime(checkpoint, device="cpu", num_steps=config.num_steps, max_frame_age_s=1.0)
+        self.config = config
+        self.checkpoint = Path(checkpoint)
+        self._instruction = ""
+        self.driver = InProcessPolicy(runtime, latency_steps=config.latency_steps, instruction=lambda: self._instruction)
+        self.stack = RobotStack(image_size=config.image_size, policy=self.driver)
+
+    def trial(self, task: str, seed: int) -> Trial:
+        from services.simulator.tasks import TASKS
+
+        cfg = self.config
+        category = TASKS[task].category.value
+        t0 = time.perf_counter()
+        frames: list[np.ndarray] = []
+        state: dict[str, Any] = {}
+        kind = "template"
+
+        def on_tick(stack: Any, out: Any) -> None:
+            if "priv0" not in state:
+                state["priv0"] = stack.sim.privileged()
+                instr = stack.sim.instruction
+                if cfg.paraphrase is not None:
+                    instr = cfg.paraphrase(task, instr, seed)
+                state["instruction"] = instr
+
+        try:
+            # The instruction is known only after reset: peek it with a cheap reset of the same seed.
+            self.stack.sim.reset(task, seed, instruction_level=cfg.instruction_level)
+            instr = self.stack.sim.instruction
+            if cfg.paraphrase is not None:
+                instr, kind = cfg.paraphrase(task, instr, seed), "unseen_paraphrase"
+            self._instruction = instr
+            self.driver.reset()
+            if cfg.video_dir is not None:
+                orig = self.driver.observe
+
+                def observe(fr: dict[str, Any], t: float) -> None:
+                    if "head" in fr:
+                        frames.append(fr["head"].rgb.copy())
+                    orig(fr, t)
+
+                self.driver.observe = observe  # type: ignore[method-assign]
+            res = self.stack.run_episode(task, seed, driver="policy", instruction_level=cfg.instruction_level,
+                                         on_tick=on_tick)
+            priv1 = self.stack.sim.privileged()
+            ro, moved = right_object(state.get("priv0", priv1), priv1)
+            progress = float(res.status.get("progress", 0.0))
+            trial = Trial(task=task, category=category, seed=seed, success=res.success,
+                          progress=1.0 if res.success else progress,
+                          time_to_success_s=res.sim_time if res.success else None, reason=res.reason,
+                          instruction=instr, instruction_kind=kind, right_object=ro, wrong_objects_moved=moved,
+                          interventions=len(res.interventions), wall_s=time.perf_counter() - t0,
+                          extra={"executor": res.status.get("arbiter", {}).get("executor", {})})
+        except Exception as e:  # noqa: BLE001 - a crashed trial is a failed trial with its reason
+            trial = Trial(task=task, category=category, seed=seed, success=False, progress=0.0, time_to_success_s=None,
+                          reason="error", instruction=self._instruction, instruction_kind=kind,
+                          error=f"{type(e).__name__}: {e}", wall_s=time.perf_counter() - t0,
+                          extra={"traceback": traceback.format_exc(limit=5)})
+        finally:
+            if cfg.video_dir is not None:
+                self.driver.observe = type(self.driver).observe.__get__(self.driver)  # type: ignore[method-assign]
+        if cfg.video_dir is not None and frames:
+            from shared.episode import encode_mp4
+
+            cfg.video_dir.mkdir(parents=True, exist_ok=True)
+            (cfg.video_dir / f"{task}_{seed}_{'ok' if trial.success else 'fail'}.mp4").write_bytes(encode_mp4(frames, 30.0))
+        return trial
+
+    def run(self, progress: Callable[[Trial], None] | None = None) -> tuple[list[Trial], dict[str, Any]]:
+        trials = []
+        for task in self.config.tasks:
+            for i in range(self.config.trials):
+                tr = self.trial(task, self.config.seed0 + i)
+                trials.append(tr)
+                if progress is not None:
+                    progress(tr)
+        return trials, summarize(trials)
