@@ -24,6 +24,7 @@ import logging
 import os
 import re
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -96,7 +97,9 @@ def save_training_checkpoint(run_dir: str | Path, step: int, *, model: torch.nn.
         (tmp / "data").mkdir(parents=True)
     barrier(info)
     msd, osd = get_state_dict(model, optimizer)
-    dcp.save({"model": msd, "optim": osd}, checkpoint_id=str(tmp / "train"))
+    with warnings.catch_warnings():  # "assuming the intent is to save in a single process": it is
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+        dcp.save({"model": msd, "optim": osd}, checkpoint_id=str(tmp / "train"), no_dist=not info.distributed)
     (tmp / "data" / f"rank_{info.rank:05d}.json").write_text(json.dumps(data_state))
     export_policy(tmp / "policy", model, transform, info, metadata)
     barrier(info)
@@ -128,7 +131,9 @@ def load_training_checkpoint(directory: Path, *, model: torch.nn.Module, optimiz
 
     msd, osd = get_state_dict(model, optimizer)
     sd = {"model": msd, "optim": osd}
-    dcp.load(sd, checkpoint_id=str(directory / "train"))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+        dcp.load(sd, checkpoint_id=str(directory / "train"), no_dist=not info.distributed)
     set_state_dict(model, optimizer, model_state_dict=sd["model"], optim_state_dict=sd["optim"])
     trainer_state = json.loads((directory / "trainer.json").read_text())
     dp = directory / "data" / f"rank_{info.rank:05d}.json"

@@ -217,6 +217,8 @@ class Trainer:
         # model, teacher, sharding, optimizer
         self.device = info.device
         self.dtype = precision_dtype(cfg.parallel.precision, self.device)
+        if cfg.parallel.flex_attention and self.device.type != "cuda":
+            raise ConfigError("parallel.flex_attention needs a GPU: FlexAttention has no backward on CPU in this torch")
         model = build_run_model(cfg, mc, self.device)
         self.teacher = build_teacher(cfg, mc, self.device, self.dtype)
         self.flops = FlopsModel.from_model(model, self.teacher.vit if self.teacher is not None else None)
@@ -235,8 +237,10 @@ class Trainer:
         self.nonfinite_steps = 0
         data_state = None
         if resume is not None:
-            ts_peek = json.loads((resume / "trainer.json").read_text())
-            self.freeze.apply(self.schedule.backbone_frozen(int(ts_peek["step"])))
+            # The saved optimizer holds backbone state only if some step before the checkpoint trained
+            # the backbone: freeze as during the last completed step, so the structures match.
+            done = int(json.loads((resume / "trainer.json").read_text())["step"])
+            self.freeze.apply(self.schedule.backbone_frozen(max(done - 1, 0)))
             ts, data_state = load_training_checkpoint(resume, model=self.model, optimizer=self.optimizer, info=info)
             self.step, self.samples_seen = int(ts["step"]), int(ts["samples_seen"])
             self.nonfinite_steps = int(ts.get("nonfinite_steps", 0))

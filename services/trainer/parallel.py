@@ -213,7 +213,7 @@ def parallelize(model: nn.Module, info: DistInfo, mesh: Any, *, precision: torch
     units = sharding_units(model)
     sharded = mesh is not None
     text_hooks: list[tuple[nn.Module, Callable]] = []
-    if sharded or activation_checkpointing:
+    if sharded or activation_checkpointing or compile:  # compile: keep the DynamicCache out of the graph
         for layer in units["text"]:
             text_hooks.append((layer, patch_text_layer(layer, activation_checkpointing)))
     if not sharded:  # a single process: the hooks can go on now
@@ -227,6 +227,12 @@ def parallelize(model: nn.Module, info: DistInfo, mesh: Any, *, precision: torch
         n = enable_flex_attention(model)
         log.info("FlexAttention on %d joint-attention modules", n)
     if compile:
+        # Each layer's forward is its own closure: dynamo keeps one cache entry per layer (and per
+        # dynamic-shape generalisation), so the limit must cover the deepest stack of one kind.
+        import torch._dynamo
+
+        deepest = max(len(v) for v in units.values())
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 2 * deepest + 8)
         for kind in ("text", "vision", "action_expert", "world_model"):
             for m in units[kind]:
                 m.forward = torch.compile(m.forward)

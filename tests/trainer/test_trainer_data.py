@@ -1,0 +1,215 @@
+"""Streams, the mixture, sample assembly, bad input, worker loading and resumable stream state."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from services.trainer.data import (
+    DataFeed,
+    DatasetSpec,
+    DatasetStream,
+    Mixture,
+    Stream,
+    StreamSpec,
+    build_datasets,
+    mixture_probabilities,
+)
+from services.trainer.episodes import EpisodeEntry, SampleAssembler, ShardIndex, WarnOnce, index_shard, load_episode
+from trainer_helpers import corrupt_copy, write_intervention_shard, write_shard_with_nan_actions
+
+
+def _spec(specs, tiny_cfg, **kw):
+    from services.policy.model import default_transform
+
+    base = dict(datasets=specs, model_cfg=tiny_cfg, transform=default_transform(tiny_cfg), seed=0, rank=0, world=1,
+                streams=2, micro_batch=2, buffer_size=8, window=4, keep_prob=0.2, max_delay=0, partition_shards=True)
+    base.update(kw)
+    return StreamSpec(**base)
+
+
+class _FakeSource:
+    def __init__(self, d: int) -> None:
+        self.d, self.n = d, 0
+
+    def next(self):
+        self.n += 1
+        return (self.d, 0, 0, self.n, 0, 0), {}
+
+
+def test_mixture_draws_in_proportion_to_w_sqrt_n():
+    """Chi-square on 10,000 emitted samples against p_i ~ w_i sqrt(n_i)."""
+    w, n = [1.0, 4.0, 10.0], [90_000, 10_000, 2_500]
+    specs = [DatasetSpec(f"d{i}", wi, "all", [ShardIndex("x.tar", 0, 0, [EpisodeEntry("e", {}, ni, ni - 1)])])
+             for i, (wi, ni) in enumerate(zip(w, n))]
+    expected_p = np.array([wi * math.sqrt(ni) for wi, ni in zip(w, n)])
+    expected_p /= expected_p.sum()
+    assert np.allclose(mixture_probabilities(specs), expected_p)
+    mix = Mixture([_FakeSource(i) for i in range(3)], expected_p, capacity=256, rng=np.random.default_rng(1))
+    counts = np.bincount([mix.next()[0][0] for _ in range(10_000)], minlength=3)
+    exp = expected_p * 10_000
+    chi2 = float(((counts - exp) ** 2 / exp).sum())
+    assert chi2 < 13.82, (counts, exp, chi2)  # df = 2, p = 0.001
+
+
+def test_stream_visits_every_shard_in_random_order(specs, tiny_cfg):
+    a = specs[0]
+    st = DatasetStream(a, 0, list(range(len(a.shards))), SampleAssembler(tiny_cfg), seed=0, stream=0, window=2,
+                       keep_prob=0.2, max_delay=0, warn=WarnOnce())
+    while st.epoch < 2:
+        st.next()
+    assert set(st.visited) == set(range(len(a.shards)))
+    assert all(v >= 2 for v in st.visited.values())
+    perms = {tuple(st._perm(e)) for e in range(6)}
+    assert len(perms) > 1  # a fresh shard order per pass
+
+
+def test_keep_probability_is_about_a_fifth(specs, tiny_cfg):
+    a = specs[0]
+    st = DatasetStream(a, 0, list(range(len(a.shards))), SampleAssembler(tiny_cfg), seed=3, stream=0, window=1,
+                       keep_prob=0.2, max_delay=0, warn=WarnOnce())
+    emitted = 0
+    while st.epoch < 6:
+        st.next()
+        emitted += 1
+    anchors = 6 * a.shards[0].anchors * len(a.shards)
+    assert 0.15 < emitted / anchors < 0.25
+
+
+def test_shards_are_partitioned_over_global_streams(specs, tiny_cfg):
+    sp = _spec(specs, tiny_cfg, streams=2, world=2, rank=1)
+    parts = [sp.shards_for(g, 0) for g in range(4)]
+    assert sorted(sum(parts, [])) == list(range(len(specs[0].shards)))  # 4 shards, 4 streams: one each
+    assert sp.shards_for(0, 1) == [0, 1]  # dataset b has 2 < 4 shards: every stream reads all
+
+
+def test_sample_matches_the_episode_format_training_view(specs, tiny_cfg):
+    """Assembly + transform give the relative chunk of ``training_chunk`` and the camera-frame state."""
+    from services.curation.episode_format import training_chunk
+    from services.policy.model import NormStats, default_transform, history_indices, relative_camera_motion
+    from shared.layout import change_frame
+
+    sh = specs[1].shards[0]
+    le = load_episode(sh.path, sh.episodes[0], tiny_cfg.inputs.cameras)
+    asm = SampleAssembler(tiny_cfg)
+    t = 45
+    raw = asm.assemble(le, t, 0, 3)
+    k, h = tiny_cfg.inputs.history_frames, tiny_cfg.inputs.chunk_horizon
+    hist = history_indices(t, k, 1.0, 30.0)
+    assert hist == [max(0, t - 30 * (k - 1 - i)) for i in range(k)]  # 1 FPS from 30 Hz, clamped at 0
+    np.testing.assert_array_equal(raw["state_history"], le.ep.state[hist])
+    assert raw["images"]["head"].shape == (k, 64, 64, 3) and "chest" not in raw["images"]
+    np.testing.assert_array_equal(raw["images"]["head"][-1], le.frames["head"][t])
+    np.testing.assert_array_equal(raw["future_images"]["head"], le.frames["head"][min(t + h - 1, len(le) - 1)])
+    assert raw["action_mask"].sum() == len(le) - t and raw["delay"] == 3
+    np.testing.assert_allclose(raw["camera_motion"]["head"],
+                               relative_camera_motion(le.ep.T_c_w[t], le.ep.T_c_w[len(le) - 1]))
+    tf = default_transform(tiny_cfg, NormStats.identity())
+    out = tf(raw, train=False)
+    s_t, rel = training_chunk(le.ep, t, h)
+    valid = raw["action_mask"]
+    np.testing.assert_allclose(out["actions"][valid], rel[valid], atol=1e-5)
+    np.testing.assert_allclose(out["state_t"], change_frame(le.ep.state[t], le.ep.T_c_w[t]), atol=1e-6)
+    assert out["delay"] == 3
+
+
+def test_corrupt_and_truncated_shards_are_skipped(shard_sets, tmp_path):
+    good = shard_sets["a"][:2]
+    bad = [corrupt_copy(good[0], str(tmp_path / "garbage.tar")), corrupt_copy(good[1], str(tmp_path / "cut.tar"), "cut")]
+    assert index_shard(bad[0]).error and index_shard(bad[1]).error
+    warn = WarnOnce()
+    from services.trainer.config import DatasetConfig
+
+    specs = build_datasets([DatasetConfig("a", good + bad)], {"a": good + bad}, None, warn)
+    assert [s.path for s in specs[0].shards] == good
+    assert warn.counts["corrupt_shard"] == 2
+
+
+def test_zero_frame_dataset_skipped_and_nothing_left_refused(shard_sets, tmp_path):
+    from services.curation.episode_format import ShardWriter
+    from services.trainer.config import DatasetConfig
+
+    empty = tmp_path / "empty.tar"
+    ShardWriter(str(empty)).close()
+    warn = WarnOnce()
+    specs = build_datasets([DatasetConfig("a", shard_sets["a"]), DatasetConfig("e", [str(empty)])],
+                           {"a": shard_sets["a"], "e": [str(empty)]}, None, warn)
+    assert [s.name for s in specs] == ["a"] and warn.counts["empty_dataset"] == 1
+    with pytest.raises(ValueError, match="no dataset has usable frames"):
+        build_datasets([DatasetConfig("e", [str(empty)])], {"e": [str(empty)]}, None, WarnOnce())
+
+
+def test_nan_action_samples_are_skipped_and_counted(tmp_path, tiny_cfg):
+    from services.trainer.config import DatasetConfig
+
+    p = write_shard_with_nan_actions(str(tmp_path / "nan.tar"), frames=40, nan_frames=(20,))
+    specs = build_datasets([DatasetConfig("n", [p])], {"n": [p]}, None)
+    sp = _spec(specs, tiny_cfg, keep_prob=1.0, window=8, streams=1)
+    s = Stream(sp, 0)
+    for _ in range(20):
+        out = s.produce()
+        assert torch.isfinite(out["batch"]["actions"]).all()
+    # anchors t in [20 - 31, 20] have the NaN action inside their chunk
+    assert s.warn.counts["nan_sample"] > 0
+
+
+def test_intervention_segments_only(tmp_path, tiny_cfg):
+    from services.trainer.config import DatasetConfig
+
+    p = write_intervention_shard(str(tmp_path / "dg.tar"), frames=40, segment=(10, 25))
+    idx = index_shard(p, "intervention")
+    assert idx.anchors == 15 and idx.frames == 40
+    specs = build_datasets([DatasetConfig("dg", [p], segments="intervention")], {"dg": [p]}, None)
+    assert specs[0].frames == 15
+    sp = _spec(specs, tiny_cfg, keep_prob=1.0, window=4, streams=1)
+    s = Stream(sp, 0)
+    ts = [r[3] for _ in range(12) for r in s.produce()["refs"]]
+    assert ts and all(10 <= t < 25 for t in ts)
+
+
+def test_stream_state_resumes_the_same_batches(specs, tiny_cfg, vlm_dir):
+    """A stream rebuilt from a saved state (buffer and window as references) continues identically."""
+    import json
+
+    from services.policy.model import default_transform
+    from services.trainer.vlm import VLMEncoder, VLMSpec
+
+    tf = default_transform(tiny_cfg)
+    vlm = VLMSpec.from_dir(vlm_dir, 2, VLMEncoder(tiny_cfg, tf.tokenizer, 256))
+    sp = _spec(specs, tiny_cfg, vlm=vlm, max_delay=5, digest=True)
+    s = Stream(sp, 1)
+    for _ in range(5):
+        s.produce()
+    st = json.loads(json.dumps(s.state_dict()))  # what the checkpoint stores
+    a = [s.produce() for _ in range(3)]
+    s2 = Stream(sp, 1)
+    s2.load_state_dict(st)
+    b = [s2.produce() for _ in range(3)]
+    assert [x["digest"] for x in a] == [x["digest"] for x in b]
+    for x, y in zip(a, b):
+        assert x["refs"] == y["refs"]
+        for k in x["vlm"]:
+            assert torch.equal(x["vlm"][k], y["vlm"][k])
+
+
+def test_round_robin_is_the_same_in_process_and_in_workers(specs, tiny_cfg):
+    """Batches depend on (seed, streams), not on the number of worker processes; a feed resumes."""
+    sp = _spec(specs, tiny_cfg, digest=True)
+    inproc = DataFeed(sp, num_workers=0)
+    seq = [inproc.next() for _ in range(6)]
+    assert [x["stream"] for x in seq] == [0, 1, 0, 1, 0, 1]
+    workers = DataFeed(sp, num_workers=2)
+    try:
+        assert [workers.next()["digest"] for _ in range(6)] == [x["digest"] for x in seq]
+    finally:
+        workers.close()
+    # resume after 3 consumed batches: the 4th comes from stream 1
+    head = DataFeed(sp, num_workers=0)
+    for _ in range(3):
+        head.next()
+    resumed = DataFeed(sp, num_workers=0, state=copy.deepcopy(head.state_dict()))
+    assert [resumed.next()["digest"] for _ in range(3)] == [x["digest"] for x in seq[3:]]
