@@ -1,0 +1,335 @@
+"""A privileged scripted expert: what a skilled operator intends, tick by tick.
+
+The expert sees the simulator's privileged state (object poses, sizes, the goal; ``Simulator.
+privileged()``) and decides, every 10 ms control tick, where it wants each robot wrist (the shifted
+wrist frame of the unified data, in the world) and how it wants each hand (6 joints). It does not
+touch the robot: :class:`~services.teleop.scripted.operator.ScriptedOperator` turns those wishes
+into operator-side signals (tracker poses, glove angles, pedal presses) exactly as a person's
+devices would produce them, and they travel the same path as a human's.
+
+Task scripts are generators (``def script(ex): yield from ex.move(...)``): one ``yield`` per
+tick, so a script can read the world at any moment and react the way a person watching the robot
+does (re-grasp after a slip, place relative to where the object actually sits in the hand).
+
+Human-like variation comes from :class:`Style`, drawn per episode: tempo, approach heights and
+offsets, hesitation before contact, a slight physiological tremor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Generator, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.simulator import robot_mjcf as rm
+from services.simulator.kinematics import fold_box_yaw, grasp_heading, top_grasp_flange_pose, yaw_of
+from services.teleop.scripted.motion import Tempo, interpolate_pose, min_jerk
+from shared.geometry import invert_transform, make_transform, quat_to_matrix
+
+SIDES = ("left", "right")
+Script = Generator[None, None, Any]
+
+OPEN = np.zeros(6)
+PREGRASP = np.array(rm.HAND_PREGRASP, dtype=np.float64)
+CLOSED = np.array(rm.HAND_CLOSED, dtype=np.float64)
+#: a pinch for objects that will be set down again: the pads meet the sides at mid-height instead of
+#: curling under the object (a full wrap puts the fingertips under it and on the table, where they
+#: cannot extend again at release, and opening then shoves the object 5-10 cm; measured)
+PINCH = np.array([rm.THUMB_ROT_RANGE[1], 1.0, 0.7, 0.7, 0.7, 0.7])
+#: index extended, the other fingers and the thumb curled: for pressing buttons
+POINT = np.array([rm.THUMB_ROT_RANGE[1], 1.2, 0.0, rm.FINGER_RANGE[1], rm.FINGER_RANGE[1], rm.FINGER_RANGE[1]])
+
+
+def other(side: str) -> str:
+    return "right" if side == "left" else "left"
+
+
+@dataclass
+class Style:
+    """One operator's manner for one episode."""
+
+    tempo: Tempo
+    hesitation: tuple[float, float]  #: pause before contact phases (s), uniform range
+    approach_height: tuple[float, float]  #: pre-grasp height above the grasp (m)
+    offset: float  #: std of lateral aim error (m)
+    heading_jitter: float  #: std of the grasp heading for round objects (rad)
+    tremor: float  #: std of the tracker tremor (m)
+    close_time: tuple[float, float]  #: time to close the hand (s)
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> "Style":
+        return cls(
+            tempo=Tempo(speed=float(rng.uniform(0.28, 0.42)), turn_speed=float(rng.uniform(1.6, 2.4)),
+                        min_duration=float(rng.uniform(0.3, 0.45))),
+            hesitation=(0.05, float(rng.uniform(0.15, 0.35))),
+            approach_height=(0.07, float(rng.uniform(0.09, 0.13))),
+            offset=float(rng.uniform(0.001, 0.003)),
+            heading_jitter=float(rng.uniform(0.05, 0.15)),
+            tremor=float(rng.uniform(0.0002, 0.0006)),
+            close_time=(0.3, float(rng.uniform(0.4, 0.6))),
+        )
+
+
+class Expert:
+    """One episode's expert over a :class:`services.simulator.core.Simulator` (read-only use)."""
+
+    def __init__(self, sim: Any, rng: np.random.Generator, dt: float = 0.01, style: Style | None = None) -> None:
+        self.sim = sim
+        self.rng = rng
+        self.dt = dt
+        self.style = style or Style.sample(rng)
+        self.info = sim.privileged()
+        self.task = str(self.info["task"])
+        self.wrist = {s: self.robot_wrist(s) for s in SIDES}  # desired robot wrist poses (world)
+        self.hand = {s: np.asarray(sim.joint_state().position[_hand_slice(s)], dtype=np.float64).copy() for s in SIDES}
+        self.shift = make_transform(p=np.array([0.0, 0.0, rm.WRIST_FORWARD_SHIFT]))
+        self.notes: dict[str, Any] = {}
+        self.finished = False
+        self._gen: Script | None = None
+
+    # ------------------------------------------------------------------ running
+    def start(self, script: Callable[["Expert"], Script] | None = None) -> None:
+        from services.teleop.scripted.tasks import SCRIPTS
+
+        fn = script or SCRIPTS[self.task]
+        self._gen = fn(self)
+        self.finished = False
+
+    def replan(self) -> None:
+        """Start the task's script again from the current world (after taking over from a policy)."""
+        self.wrist = {s: self.robot_wrist(s) for s in SIDES}
+        self.start()
+
+    def step(self) -> bool:
+        """Advance one tick; False once the script has finished (the operator then just holds)."""
+        if self._gen is None or self.finished:
+            return False
+        try:
+            next(self._gen)
+        except StopIteration:
+            self.finished = True
+            return False
+        return True
+
+    # ------------------------------------------------------------------ world (privileged)
+    def refresh(self) -> dict[str, Any]:
+        self.info = self.sim.privileged()
+        return self.info
+
+    def obj(self, name: str) -> dict[str, Any]:
+        return self.refresh()["objects"][name]
+
+    def pos(self, name: str) -> np.ndarray:
+        return np.asarray(self.sim.object_pose(name)[0], dtype=np.float64)
+
+    def quat(self, name: str) -> np.ndarray:
+        return np.asarray(self.sim.object_pose(name)[1], dtype=np.float64)
+
+    def rot(self, name: str) -> np.ndarray:
+        return quat_to_matrix(self.quat(name))
+
+    def pose(self, name: str) -> np.ndarray:
+        return make_transform(self.rot(name), self.pos(name))
+
+    def touching(self, name: str) -> set[str]:
+        return set(self.sim.world.hands_touching(name))
+
+    def dropped(self, side: str, name: str, patience: float = 0.08) -> Callable[[], bool]:
+        """A condition that becomes true once ``side`` has not touched ``name`` for ``patience`` s."""
+        state = {"since": None}
+
+        def cond() -> bool:
+            if side in self.touching(name):
+                state["since"] = None
+                return False
+            t = self.time()
+            if state["since"] is None:
+                state["since"] = t
+            return t - state["since"] >= patience
+
+        return cond
+
+    def robot_wrist(self, side: str) -> np.ndarray:
+        return self.sim.gt.wrist_pose(self.sim.data, side)
+
+    def time(self) -> float:
+        return float(self.sim.time)
+
+    def time_left(self) -> float:
+        return float(self.info["time_limit"]) - self.time()
+
+    def flange_to_wrist(self, T_flange: np.ndarray) -> np.ndarray:
+        return np.asarray(T_flange, dtype=np.float64) @ self.shift
+
+    def wrist_to_flange(self, T_wrist: np.ndarray) -> np.ndarray:
+        return np.asarray(T_wrist, dtype=np.float64) @ invert_transform(self.shift)
+
+    def uniform(self, lo: float, hi: float) -> float:
+        return float(self.rng.uniform(lo, hi))
+
+    def aim_error(self) -> np.ndarray:
+        e = self.rng.normal(0.0, self.style.offset, 3)
+        e[2] = 0.0
+        return e
+
+    # ------------------------------------------------------------------ body sense
+    def reach_error(self, side: str, W: np.ndarray, iterations: int = 60) -> float:
+        """How far (m, plus 0.1 m per rad) the robot's wrist would stay from ``W``: the operator's
+        sense of what the robot can do, from a scratch IK (no collision limits) started at the
+        robot's current arm joints. Used to pick a comfortable hand orientation."""
+        from services.controller.ik import ArmIK, IKConfig
+        from shared import robot
+
+        ik = self.notes.get("ik")
+        if ik is None:
+            ik = self.notes["ik"] = ArmIK(IKConfig(collision_avoidance=False, max_velocity=(12.0,) * 7))
+        q = self.sim.joint_state().position
+        ik.sync(np.concatenate([q[robot.LEFT_ARM], q[robot.RIGHT_ARM]]))
+        target = self.wrist_to_flange(W)
+        ik.set_target(side, target)
+        ik.set_target(other(side), ik.flange_pose(other(side)))
+        for _ in range(iterations):
+            ik.step()
+        dp, da = ik.errors(side, target)
+        return dp + 0.1 * da
+
+    def most_reachable(self, side: str, candidates: Iterable[np.ndarray]) -> np.ndarray:
+        best, err = None, np.inf
+        for W in candidates:
+            e = self.reach_error(side, W)
+            if e < err:
+                best, err = W, e
+            if e < 0.003:
+                break
+        assert best is not None
+        return best
+
+    # ------------------------------------------------------------------ grasp geometry
+    def top_grasp(self, side: str, name: str, *, pitch: float | None = None, heading: float | None = None,
+                  offset: np.ndarray | None = None, depth: float = 0.0) -> np.ndarray:
+        """Wrist pose of the robot's top grasp around object ``name`` (center + offset)."""
+        o = self.obj(name)
+        size = o["size"]
+        hh = float(size[2] if len(size) == 3 else (size[1] if len(size) == 2 else size[0]))
+        c = self.pos(name) + (np.zeros(3) if offset is None else offset)
+        if heading is None:
+            if len(size) == 3:  # a box: snap the heading to one of its faces
+                heading = grasp_heading(side, c[:2], np.pi / 2, fold_box_yaw(yaw_of(self.quat(name))))
+            else:
+                heading = grasp_heading(side, c[:2]) + float(self.rng.normal(0.0, self.style.heading_jitter))
+        p, R = top_grasp_flange_pose(c, hh + depth, heading, pitch)
+        return self.flange_to_wrist(make_transform(R, p))
+
+    def held_offset(self, side: str, name: str) -> np.ndarray:
+        """Object pose in the robot's (actual) wrist frame: where it sits in the hand."""
+        return invert_transform(self.robot_wrist(side)) @ self.pose(name)
+
+    def upright_wrist(self, side: str, name: str) -> np.ndarray:
+        """Wrist orientation that turns the held object upright (the hand's pitch tilts objects in
+        the grasp): the smallest rotation taking the object's most vertical axis to world +z,
+        applied to the wrist. Spheres need none."""
+        R_w = self.robot_wrist(side)[:3, :3]
+        kind = str(self.obj(name).get("kind", ""))
+        if kind in ("sphere", "ball"):
+            return R_w
+        R_o = self.rot(name)
+        axes = R_o if len(self.obj(name)["size"]) == 3 else R_o[:, 2:3]  # boxes: any axis; round: their axis
+        k = int(np.argmax(np.abs(axes[2])))
+        a = axes[:, k] * np.sign(axes[2, k])
+        v = np.cross(a, [0.0, 0.0, 1.0])
+        sv = float(np.linalg.norm(v))
+        if sv < 1e-6:
+            return R_w
+        ang = float(np.arctan2(sv, a[2]))
+        from shared.geometry import axis_angle_to_matrix
+
+        return axis_angle_to_matrix(v / sv, ang) @ R_w
+
+    def face_toward(self, side: str, R_wrist: np.ndarray, xy: np.ndarray, blend: float = 1.0) -> np.ndarray:
+        """``R_wrist`` turned about the vertical so the fingers point the comfortable way for a
+        target at ``xy`` (away from the shoulder): arms reach much farther across the body that way."""
+        from shared.geometry import axis_angle_to_matrix
+
+        z = R_wrist[:, 2]
+        cur = float(np.arctan2(z[1], z[0]))
+        want = grasp_heading(side, np.asarray(xy)[:2])
+        d = (want - cur + np.pi) % (2 * np.pi) - np.pi
+        return axis_angle_to_matrix([0.0, 0.0, 1.0], blend * d) @ R_wrist
+
+    def wrist_for_object(self, side: str, name: str, p_goal: np.ndarray, R_wrist: np.ndarray | None = None) -> np.ndarray:
+        """Wrist pose (orientation ``R_wrist``, default the current wish) that puts the held
+        object's centre at ``p_goal``."""
+        off = self.held_offset(side, name)
+        R = self.wrist[side][:3, :3] if R_wrist is None else np.asarray(R_wrist)
+        return make_transform(R, np.asarray(p_goal, dtype=np.float64) - R @ off[:3, 3])
+
+    # ------------------------------------------------------------------ motion primitives (generators)
+    def move(self, side: str, goal: np.ndarray, *, scale: float = 1.0, duration: float | None = None,
+             hand: np.ndarray | None = None, abort: Callable[[], bool] | None = None) -> Script:
+        """Minimum-jerk move of one wrist to ``goal`` (world), optionally shaping the hand on the way.
+
+        Returns False if ``abort()`` became true on the way (checked every tick; the move stops
+        where it is, as a person stops when they see the object slip)."""
+        start = self.wrist[side].copy()
+        h0 = self.hand[side].copy()
+        d = duration if duration is not None else self.style.tempo.duration(start, goal, scale)
+        n = max(1, int(round(d / self.dt)))
+        for k in range(1, n + 1):
+            if abort is not None and abort():
+                return False
+            u = min_jerk(k / n)
+            self.wrist[side] = interpolate_pose(start, goal, u)
+            if hand is not None:
+                self.hand[side] = h0 + u * (np.asarray(hand) - h0)
+            yield
+        return True
+
+    def move_by(self, side: str, dp: Iterable[float], **kw: Any) -> Script:
+        goal = self.wrist[side].copy()
+        goal[:3, 3] += np.asarray(list(dp), dtype=np.float64)
+        yield from self.move(side, goal, **kw)
+
+    def hand_to(self, side: str, q: np.ndarray, duration: float | None = None) -> Script:
+        h0 = self.hand[side].copy()
+        d = duration if duration is not None else self.uniform(*self.style.close_time)
+        n = max(1, int(round(d / self.dt)))
+        for k in range(1, n + 1):
+            self.hand[side] = h0 + min_jerk(k / n) * (np.asarray(q, dtype=np.float64) - h0)
+            yield
+
+    def wait(self, seconds: float) -> Script:
+        for _ in range(max(0, int(round(seconds / self.dt)))):
+            yield
+
+    def hesitate(self) -> Script:
+        yield from self.wait(self.uniform(*self.style.hesitation))
+
+    def until(self, cond: Callable[[], bool], timeout: float) -> Script:
+        """Hold still until ``cond()`` or ``timeout`` seconds."""
+        for _ in range(int(round(timeout / self.dt))):
+            if cond():
+                return
+            yield
+
+    def together(self, *gens: Script) -> Script:
+        """Run several primitives at once (both hands), tick-locked, until all have finished."""
+        live = list(gens)
+        while live:
+            nxt = []
+            for g in live:
+                try:
+                    next(g)
+                    nxt.append(g)
+                except StopIteration:
+                    pass
+            live = nxt
+            if live:
+                yield
+
+
+def _hand_slice(side: str) -> slice:
+    from shared import robot
+
+    return robot.HAND_SLICES[side]

@@ -1,0 +1,748 @@
+"""Expert scripts for every simulator task: what a skilled operator does, step by step.
+
+Each script is a generator over an :class:`~services.teleop.scripted.expert.Expert` (one ``yield``
+per 10 ms tick). Scripts read the privileged world when they need it and react to what happened
+(a grasp that slipped is retried, a placement is computed from where the object sits in the hand),
+so they also work when started from the middle of a task (an operator taking over from a policy).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from services.simulator import robot_mjcf as rm
+from services.simulator.kinematics import grasp_heading, top_grasp_flange_pose, wrist_rotation, yaw_of
+from services.teleop.scripted.expert import CLOSED, OPEN, PINCH, POINT, PREGRASP, Expert, Script, other
+from shared.geometry import axis_angle_to_matrix, make_transform, quat_to_matrix
+
+TABLE_Z = rm.TABLE_HEIGHT
+
+
+# ============================================================================ shared skills
+def park(ex: Expert, side: str, dx: float = -0.08, dy: float = 0.12, dz: float = 0.02) -> Script:
+    """Move an idle hand out of the way (back and outward), so the working arm can cross over."""
+    s = 1.0 if side == "left" else -1.0
+    yield from ex.move_by(side, (dx, s * dy, dz), scale=0.8)
+
+
+def lifted(ex: Expert, side: str, name: str, z0: float, dz: float) -> bool:
+    return side in ex.touching(name) and ex.pos(name)[2] > z0 + dz
+
+
+def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int = 3, pitch: float | None = None,
+          heading: float | None = None, depth: float = 0.0, hand: np.ndarray = CLOSED) -> Script:
+    """Top grasp and lift; returns True when the object came up with the hand."""
+    for _ in range(attempts):
+        if ex.time_left() < 3.0:
+            return False
+        z0 = float(ex.pos(name)[2])
+        G = ex.top_grasp(side, name, pitch=pitch, heading=heading, depth=depth)
+        G[:3, 3] += ex.aim_error()
+        pre = G.copy()
+        pre[2, 3] += ex.uniform(*ex.style.approach_height)
+        yield from ex.move(side, pre, hand=PREGRASP)
+        yield from ex.hesitate()
+        yield from ex.move(side, G, scale=0.5)
+        yield from ex.hand_to(side, hand)
+        yield from ex.wait(0.1)
+        up = G.copy()
+        up[2, 3] += lift
+        yield from ex.move(side, up, scale=0.6)
+        yield from ex.wait(0.1)
+        if lifted(ex, side, name, z0, 0.5 * lift):
+            return True
+        yield from ex.hand_to(side, PREGRASP, 0.3)
+        yield from ex.move_by(side, (0.0, 0.0, 0.05))
+    return False
+
+
+def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float = 0.08, release: np.ndarray = PREGRASP,
+          descend_scale: float = 0.4, retreat: float = 0.1, upright: bool = True) -> Script:
+    """Carry the held object so its centre is at ``p_goal`` (turned upright), release, retreat up.
+
+    Returns False if the object slipped out on the way (the caller re-grasps). Release order
+    matters on this hand: fingers first, then the thumb. The fingers press the object toward the
+    opposed thumb; taking the thumb away first lets them shove it (measured: 5-10 cm). The wrist is
+    turned so the object, tilted in the grasp by the hand's pitch, lands flat, and about the
+    vertical so the fingers point away from the shoulder (the arm reaches much farther across).
+    """
+    p_goal = np.asarray(p_goal, dtype=np.float64)
+    R = ex.upright_wrist(side, name) if upright else ex.robot_wrist(side)[:3, :3]
+    R = ex.face_toward(side, R, p_goal[:2])
+    slipped = ex.dropped(side, name)
+    hover = ex.wrist_for_object(side, name, p_goal + [0.0, 0.0, above], R)
+    if not (yield from ex.move(side, hover, scale=0.8, abort=slipped)):
+        return False
+    yield from ex.hesitate()
+    down = ex.wrist_for_object(side, name, p_goal, R)
+    if not (yield from ex.move(side, down, scale=descend_scale, abort=slipped)):
+        return False
+    yield from ex.wait(0.1)
+    q = ex.hand[side].copy()
+    q[2:] = release[2:]
+    yield from ex.hand_to(side, q, 0.4)
+    yield from ex.hand_to(side, release, 0.3)
+    yield from ex.wait(0.1)
+    yield from ex.move_by(side, (0.0, 0.0, retreat), scale=0.6)
+    return True
+
+
+def pick_and_place(ex: Expert, side: str, name: str, goal: Callable[[], np.ndarray], *, hand: np.ndarray = PINCH,
+                   lift: float = 0.1, attempts: int = 3, **place_kw: object) -> Script:
+    """Grasp, carry and place, re-grasping if the object slips out on the way."""
+    for _ in range(attempts):
+        if not (yield from grasp(ex, side, name, lift=lift, hand=hand)):
+            return False
+        if (yield from place(ex, side, name, goal(), **place_kw)):  # type: ignore[arg-type]
+            return True
+        yield from ex.hand_to(side, PREGRASP, 0.3)
+        yield from ex.move_by(side, (0.0, 0.0, 0.06))
+    return False
+
+
+def hold(ex: Expert, seconds: float = 5.0) -> Script:
+    yield from ex.wait(seconds)
+
+
+def half_height(ex: Expert, name: str) -> float:
+    size = ex.obj(name)["size"]
+    return float(size[2] if len(size) == 3 else (size[1] if len(size) == 2 else size[0]))
+
+
+def is_ball(ex: Expert, name: str) -> bool:
+    return len(ex.obj(name)["size"]) == 1
+
+
+def task_side(ex: Expert, name: str | None = None) -> str:
+    h = str(ex.info["hand"])
+    if h in ("left", "right"):
+        return h
+    y = ex.pos(name)[1] if name else 0.0
+    return "left" if y >= 0 else "right"
+
+
+# ============================================================================ PnP-Easy
+def pick_up_object(ex: Expert) -> Script:
+    target = ex.info["roles"]["target"]
+    side = task_side(ex, target)
+    yield from park(ex, other(side))
+    ok = yield from grasp(ex, side, target, lift=0.12)
+    if ok:
+        yield from hold(ex, 2.0)
+
+
+def place_on_plate(ex: Expert) -> Script:
+    target = ex.info["roles"]["target"]
+    side = task_side(ex, target)
+    yield from park(ex, other(side))
+    jitter = ex.rng.normal(0.0, 0.12, 2)
+
+    ball = is_ball(ex, target)  # a pinch cannot hold a ball: wrap it, and let it down from just above
+
+    def goal() -> np.ndarray:
+        g = ex.refresh()["goal"]
+        c = np.asarray(g["center"], dtype=np.float64)
+        return np.array([c[0] + jitter[0] * g["radius"], c[1] + jitter[1] * g["radius"],
+                         float(g["surface_z"]) + half_height(ex, target) + (0.012 if ball else 0.004)])
+
+    if (yield from pick_and_place(ex, side, target, goal, hand=CLOSED if ball else PINCH)):
+        yield from hold(ex, 1.5)
+
+
+# ============================================================================ PnP-Medium
+def _drop_goal(ex: Expert, target: str, clearance: float) -> Callable[[], np.ndarray]:
+    """Over a container's opening, the object's bottom ``clearance`` above the rim."""
+    jitter = ex.rng.normal(0.0, 0.004, 2)
+
+    def goal() -> np.ndarray:
+        g = ex.refresh()["goal"]
+        c = np.asarray(g["center"], dtype=np.float64)
+        return np.array([c[0] + jitter[0], c[1] + jitter[1], float(g["rim_z"]) + half_height(ex, target) + clearance])
+
+    return goal
+
+
+def place_in_bowl(ex: Expert) -> Script:
+    target = ex.info["roles"]["target"]
+    side = task_side(ex, target)
+    yield from park(ex, other(side))
+    # released in the air over the opening, so a full wrap (the firmest grasp) is fine
+    if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.012), hand=CLOSED, lift=0.12, above=0.06,
+                                  retreat=0.08)):
+        yield from hold(ex, 1.5)
+
+
+def ball_in_bucket(ex: Expert) -> Script:
+    target = ex.info["roles"]["target"]
+    side = task_side(ex, target)
+    yield from park(ex, other(side))
+    if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.015), hand=CLOSED, lift=0.15, above=0.06,
+                                  retreat=0.08)):
+        yield from hold(ex, 1.5)
+
+
+# ============================================================================ PnP-Hard
+def stack_cubes(ex: Expert) -> Script:
+    top = ex.info["roles"]["target"]
+    side = task_side(ex, top)
+    yield from park(ex, other(side))
+
+    def goal() -> np.ndarray:
+        return np.asarray(ex.refresh()["goal"]["center"], dtype=np.float64) + [0.0, 0.0, 0.004]
+
+    if (yield from pick_and_place(ex, side, top, goal, above=0.06, descend_scale=0.3)):
+        yield from hold(ex, 1.5)
+
+
+def pack_two_objects(ex: Expert) -> Script:
+    targets = list(ex.info["roles"]["targets"])
+    # the left target goes into the box's left half with the left hand, the right one likewise
+    order = sorted(targets, key=lambda n: -ex.pos(n)[1])
+    for k, name in enumerate(order):
+        side = "left" if k == 0 else "right"
+
+        def goal(side: str = side, name: str = name) -> np.ndarray:
+            g = ex.refresh()["goal"]
+            R = ex.rot("box")
+            hy = float(g["inner_half"][1])
+            y_box = R[:, 1] if R[1, 1] >= 0 else -R[:, 1]  # the box axis that points left (+y world)
+            c = ex.pos("box") + (0.45 if side == "left" else -0.45) * hy * y_box
+            return np.array([c[0], c[1], float(g["rim_z"]) + half_height(ex, name) + 0.012])
+
+        yield from pick_and_place(ex, side, name, goal, hand=CLOSED, lift=0.12, above=0.05)
+        yield from park(ex, side, dx=-0.04, dy=0.08)
+    yield from hold(ex, 1.5)
+
+
+# ============================================================================ Non-prehensile
+def hand_frame(fingers: np.ndarray, back: np.ndarray) -> np.ndarray:
+    """Wrist rotation with the fingers along ``fingers`` and the back of the hand toward ``back``."""
+    return wrist_rotation(np.asarray(fingers, dtype=np.float64), np.asarray(back, dtype=np.float64))
+
+
+def tip_offset(ex: Expert, side: str, hand: np.ndarray, finger: int) -> np.ndarray:
+    """A fingertip's position in the wrist frame for a hand shape (the robot's hand FK)."""
+    if "fk" not in ex.notes:
+        from services.controller.hand import HandFK
+
+        ex.notes["fk"] = HandFK()
+    return ex.notes["fk"].tips(side, hand)[finger]
+
+
+def push_to_target(ex: Expert) -> Script:
+    """Slide the block across the table with the flat of the fingers (fingers pointing down)."""
+    roles = ex.info["roles"]
+    block, zone = roles["target"], roles["goal_zone"]
+    side = task_side(ex, block)
+    yield from park(ex, other(side))
+    half = ex.obj(block)["size"]
+    for _ in range(3):
+        b, z = ex.pos(block), ex.pos(zone)
+        d = z[:2] - b[:2]
+        dist = float(np.linalg.norm(d))
+        if dist < 0.015:
+            break
+        d /= dist
+        d3 = np.array([d[0], d[1], 0.0])
+        reach = float(np.max(np.abs(ex.rot(block)[:2, :2].T @ d))) * max(half[0], half[1]) + 0.0095 + 0.012
+        tip_z = TABLE_Z + 0.012 + ex.uniform(0.0, 0.004)
+        p_tip = np.array([b[0] - d[0] * (reach + 0.02), b[1] - d[1] * (reach + 0.02), tip_z])
+        mid = tip_offset(ex, side, OPEN, 2)  # the middle fingertip: the centre of the pushing edge
+        cands = []
+        for tilt in (0.0, 0.4, -0.4):  # fingers down, leaning along or against the push
+            for sgn in (1.0, -1.0):  # palm or back of the hand does the pushing
+                f = np.array([d[0] * np.sin(tilt), d[1] * np.sin(tilt), -np.cos(tilt)])
+                R = hand_frame(f, -sgn * d3)
+                cands.append(make_transform(R, p_tip - R @ mid))
+        W = ex.most_reachable(side, cands)
+        above = W.copy()
+        above[2, 3] += 0.08
+        yield from ex.move(side, above, hand=OPEN)
+        yield from ex.hesitate()
+        yield from ex.move(side, W, scale=0.5)
+        overshoot = ex.uniform(0.0, 0.01)
+        goal = W.copy()
+        goal[:3, 3] += d3 * (dist + 0.02 + overshoot)
+        yield from ex.move(side, goal, scale=0.25)
+        yield from ex.wait(0.2)
+        back = goal.copy()
+        back[:3, 3] -= d3 * 0.03
+        yield from ex.move(side, back, scale=0.5)
+        back[2, 3] += 0.08
+        yield from ex.move(side, back, scale=0.6)
+        yield from ex.wait(0.3)
+    yield from hold(ex, 1.0)
+
+
+def press_button(ex: Expert) -> Script:
+    """Point with the index finger and press the named button straight down."""
+    target = ex.info["roles"]["target"]
+    side = task_side(ex, target)
+    yield from park(ex, other(side))
+    g = ex.refresh()["goal"]
+    top = np.asarray(g["press_point"], dtype=np.float64)
+    hd = ex.face_toward(side, np.eye(3), top[:2])[:, 0]  # a comfortable heading
+    pitch = np.radians(ex.uniform(55.0, 65.0))
+    fingers = np.array([np.cos(pitch) * hd[0], np.cos(pitch) * hd[1], -np.sin(pitch)])
+    back = np.array([np.sin(pitch) * hd[0], np.sin(pitch) * hd[1], np.cos(pitch)])
+    R = hand_frame(fingers, back)
+    tip = tip_offset(ex, side, POINT, 1) + [0.0, 0.0, 0.0]
+    tip_world = R @ tip
+    W = make_transform(R, top + [0.0, 0.0, 0.002] - tip_world)
+    above = W.copy()
+    above[2, 3] += 0.06
+    yield from ex.move(side, above, hand=POINT)
+    yield from ex.hesitate()
+    yield from ex.move(side, W, scale=0.4)
+    press = W.copy()
+    press[2, 3] -= float(g["travel"]) + 0.004
+    yield from ex.move(side, press, duration=0.4)
+    yield from ex.wait(0.3)
+    yield from ex.move(side, above, scale=0.6)
+    yield from hold(ex, 1.0)
+
+
+def close_laptop(ex: Expert) -> Script:
+    """Come down behind the open lid's top edge, then ride the lid shut with the flat hand.
+
+    The hand is placed against the lid's outer face with the fingers pointing along it toward the
+    hinge; it then rotates rigidly with the lid about the hinge axis, pulling the lid toward the
+    body past upright and laying it down, palm flat on it at the end."""
+    g = ex.refresh()["goal"]
+    hinge = np.asarray(g["hinge_pos"], dtype=np.float64)
+    side = task_side(ex, "laptop")
+    yield from park(ex, other(side))
+    Rb = ex.rot("laptop")
+    ax, ay, az = Rb[:, 0], Rb[:, 1], Rb[:, 2]
+    L = 0.16
+    phi0 = float(g["angle"])
+    mid = tip_offset(ex, side, OPEN, 2)
+
+    def hand_at(phi: float, reach: float, gap: float) -> np.ndarray:
+        along = -np.cos(phi) * ax + np.sin(phi) * az  # hinge -> top edge
+        normal = np.sin(phi) * ax + np.cos(phi) * az  # the lid's outer face
+        R = hand_frame(-along, normal)  # fingers toward the hinge, palm on the outer face
+        tip = hinge + along * reach + normal * (0.0095 + gap)
+        return make_transform(R, tip - R @ mid)
+
+    start = ex.most_reachable(side, [hand_at(phi0, r, 0.01) for r in (0.5 * L, 0.35 * L, 0.65 * L)])
+    reach = None
+    for r in (0.5 * L, 0.35 * L, 0.65 * L):
+        if np.allclose(hand_at(phi0, r, 0.01), start):
+            reach = r
+    assert reach is not None
+    high = start.copy()
+    high[2, 3] += 0.12
+    high[:3, 3] += (np.sin(phi0) * ax + np.cos(phi0) * az) * 0.03
+    yield from ex.move(side, high, hand=OPEN)
+    yield from ex.hesitate()
+    yield from ex.move(side, hand_at(phi0, reach, 0.012), scale=0.5)
+    for phi in np.linspace(phi0, 0.0, 18):
+        yield from ex.move(side, hand_at(float(phi), reach, -0.003), duration=0.16)
+    yield from ex.wait(0.4)
+    yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
+    yield from hold(ex, 1.0)
+
+
+def open_drawer(ex: Expert) -> Script:
+    """Lay the fingers on top of the drawer's handle bar, lean on it, and drag it out by friction.
+
+    The hand comes in level from the front (the other drawer's handle is right above the bottom
+    one, so a hand coming down from above would land on it)."""
+    g = ex.refresh()["goal"]
+    side = task_side(ex, ex.info["roles"]["target"])
+    yield from park(ex, other(side))
+    handle = np.asarray(g["handle_pos"], dtype=np.float64)
+    pull = np.asarray(g["pull_dir"], dtype=np.float64)
+    pull[2] = 0.0
+    pull /= np.linalg.norm(pull)
+    tip = tip_offset(ex, side, OPEN, 2)
+    cands = []
+    for dip in (0.0, 0.08, -0.08):  # fingers level toward the cabinet (the back of the hand clears the bar above)
+        f = np.array([-pull[0] * np.cos(dip), -pull[1] * np.cos(dip), -np.sin(dip)])
+        R = hand_frame(f, [0.0, 0.0, 1.0])
+        # the bar sits under the distal pads, 1.5 cm short of the fingertip
+        contact = handle + [0.0, 0.0, 0.007 + 0.0095] - f * 0.0
+        p_tip = contact + f * 0.015
+        cands.append(make_transform(R, p_tip - R @ tip))
+    W = ex.most_reachable(side, cands)
+    away = W.copy()  # first in front of the cabinet at the handle's height, well clear of it
+    away[:3, 3] += pull * 0.2 + [0.0, 0.0, 0.01]
+    yield from ex.move(side, away, hand=OPEN)
+    front = W.copy()
+    front[:3, 3] += pull * 0.05 + [0.0, 0.0, 0.008]
+    yield from ex.move(side, front, scale=0.6)
+    yield from ex.hesitate()
+    level = W.copy()
+    level[2, 3] += 0.008
+    yield from ex.move(side, level, scale=0.4)
+    press = W.copy()
+    press[2, 3] -= 0.006  # lean on the bar: the friction is what pulls
+    yield from ex.move(side, press, duration=0.4)
+    out = press.copy()
+    out[:3, 3] += pull * ex.uniform(0.11, 0.125)
+    yield from ex.move(side, out, scale=0.25)
+    yield from ex.wait(0.2)
+    up = out.copy()
+    up[2, 3] += 0.03
+    up[:3, 3] += pull * 0.03
+    yield from ex.move(side, up, scale=0.6)
+    yield from hold(ex, 1.0)
+
+
+# ============================================================================ Reorient
+def rotate_about(ex: Expert, side: str, point: np.ndarray, axis: np.ndarray, angle: float, steps: int = 12,
+                 step_time: float = 0.12) -> Script:
+    """Turn the wrist about a world axis through ``point`` (a held object's centre), in steps."""
+    W0 = ex.wrist[side].copy()
+    for k in range(1, steps + 1):
+        Rk = axis_angle_to_matrix(axis, angle * k / steps)
+        W = np.eye(4)
+        W[:3, :3] = Rk @ W0[:3, :3]
+        W[:3, 3] = point + Rk @ (W0[:3, 3] - point)
+        yield from ex.move(side, W, duration=step_time)
+
+
+def upright_bottle(ex: Expert) -> Script:
+    """Grasp the lying bottle across its body, lift it, roll the wrist until the cap points up, set it down."""
+    bottle = ex.info["roles"]["target"]
+    side = task_side(ex, bottle)
+    yield from park(ex, other(side))
+    radius, hh = (float(v) for v in ex.obj(bottle)["size"])
+    for _ in range(3):
+        if ex.time_left() < 6.0:
+            return
+        axis = ex.rot(bottle)[:, 2]
+        psi = float(np.arctan2(axis[1], axis[0]))
+        want = grasp_heading(side, ex.pos(bottle)[:2])
+        heading = min((psi + np.pi / 2, psi - np.pi / 2), key=lambda h: abs((h - want + np.pi) % (2 * np.pi) - np.pi))
+        c = ex.pos(bottle) - axis * 0.012  # a little toward the base, away from the neck
+        p, R = top_grasp_flange_pose(c, radius, heading)
+        G = ex.flange_to_wrist(make_transform(R, p))
+        pre = G.copy()
+        pre[2, 3] += ex.uniform(*ex.style.approach_height)
+        yield from ex.move(side, pre, hand=PREGRASP)
+        yield from ex.hesitate()
+        yield from ex.move(side, G, scale=0.5)
+        yield from ex.hand_to(side, CLOSED)
+        yield from ex.wait(0.1)
+        z0 = float(ex.pos(bottle)[2])
+        up = G.copy()
+        up[2, 3] += 0.17
+        yield from ex.move(side, up, scale=0.6)
+        if not lifted(ex, side, bottle, z0, 0.08):
+            yield from ex.hand_to(side, PREGRASP, 0.3)
+            yield from ex.move_by(side, (0.0, 0.0, 0.05))
+            continue
+        # roll about the finger axis by a quarter turn, the way that brings the cap up
+        zf = ex.robot_wrist(side)[:3, 2]
+        cap = ex.rot(bottle)[:, 2]
+        ang = max((np.pi / 2, -np.pi / 2), key=lambda a: (axis_angle_to_matrix(zf, a) @ cap)[2])
+        slipped = ex.dropped(side, bottle)
+        yield from rotate_about(ex, side, ex.pos(bottle), zf, ang, steps=10, step_time=0.1)
+        if slipped():
+            continue
+        R_up = ex.upright_wrist(side, bottle)
+        goal = ex.pos(bottle).copy()
+        goal[2] = TABLE_Z + hh + 0.006
+        hover = ex.wrist_for_object(side, bottle, goal + [0.0, 0.0, 0.05], R_up)
+        yield from ex.move(side, hover, scale=0.6)
+        down = ex.wrist_for_object(side, bottle, goal, R_up)
+        yield from ex.move(side, down, scale=0.3)
+        yield from ex.wait(0.15)
+        q = ex.hand[side].copy()
+        q[2:] = 0.0
+        yield from ex.hand_to(side, q, 0.4)
+        yield from ex.hand_to(side, PREGRASP, 0.3)
+        yield from ex.move_by(side, (0.0, 0.0, 0.08), scale=0.5)
+        yield from hold(ex, 1.5)
+        return
+
+
+def side_grasp(ex: Expert, side: str, centre: np.ndarray, radius: float, *, fingers_first: bool = True) -> np.ndarray:
+    """Wrist pose of a side grasp: palm facing ``centre`` horizontally, fingers level around it."""
+    sh_xy = ex.robot_wrist(side)[:2, 3]
+    u = np.array([centre[0] - sh_xy[0], centre[1] - sh_xy[1], 0.0])
+    u /= np.linalg.norm(u)
+    cands = []
+    for turn in (0.0, 0.35, -0.35, 0.7, -0.7):
+        uu = axis_angle_to_matrix([0.0, 0.0, 1.0], turn) @ u
+        for up in (1.0, -1.0):
+            x = -uu  # back of the hand away from the object
+            y = np.array([0.0, 0.0, up])
+            z = np.cross(x, y)
+            R = np.stack([x, y, z], axis=-1)
+            gp = np.asarray(rm.grasp_point(radius))
+            F = make_transform(R, centre - R @ gp)
+            cands.append(ex.flange_to_wrist(F))
+    return ex.most_reachable(side, cands)
+
+
+def pour_into_bowl(ex: Expert) -> Script:
+    """Side-grasp the cup, carry it over the bowl, tip it out away from the palm, set it back upright."""
+    cup = ex.info["roles"]["target"]
+    side = task_side(ex, cup)
+    yield from park(ex, other(side))
+    outer = 0.027 + 0.006
+    for _ in range(2):
+        base = ex.pos(cup)
+        centre = base + [0.0, 0.0, 0.042]
+        G = side_grasp(ex, side, centre, outer)
+        back = G.copy()
+        back[:3, 3] += G[:3, 0] * 0.07 + [0.0, 0.0, 0.03]  # back of the hand points away from the cup
+        yield from ex.move(side, back, hand=PREGRASP)
+        yield from ex.hesitate()
+        yield from ex.move(side, G, scale=0.5)
+        yield from ex.hand_to(side, CLOSED)
+        yield from ex.wait(0.1)
+        z0 = float(ex.pos(cup)[2])
+        yield from ex.move_by(side, (0.0, 0.0, 0.12), scale=0.5)
+        if lifted(ex, side, cup, z0, 0.06):
+            break
+        yield from ex.hand_to(side, PREGRASP, 0.3)
+        yield from ex.move(side, back, scale=0.6)
+    else:
+        return
+    g = ex.refresh()["goal"]
+    bowl = np.asarray(g["center"], dtype=np.float64)
+    W = ex.robot_wrist(side)
+    out = -W[:3, 0]  # from the palm toward the cup: the side the cup tips to
+    c_now = ex.pos(cup) + ex.rot(cup)[:, 2] * 0.042
+    target_c = np.array([bowl[0], bowl[1], float(g["rim_z"]) + 0.11]) - out * 0.04
+    carry = W.copy()
+    carry[:3, 3] += target_c - c_now
+    yield from ex.move(side, carry, scale=0.6)
+    zf = ex.robot_wrist(side)[:3, 2]
+    cupax = ex.rot(cup)[:, 2]
+    ang = max((2.2, -2.2), key=lambda a: float(np.dot(axis_angle_to_matrix(zf, a) @ cupax, out)))
+    centre = ex.pos(cup) + ex.rot(cup)[:, 2] * 0.042
+    yield from rotate_about(ex, side, centre, zf, ang, steps=14, step_time=0.12)
+    yield from ex.wait(1.0)
+    yield from rotate_about(ex, side, centre, zf, -ang, steps=10, step_time=0.12)
+    yield from hold(ex, 2.0)
+
+
+# ============================================================================ Bimanual
+def handover(ex: Expert) -> Script:
+    """Lift with the giving hand (fingers across the receiver's approach), bring it to the middle,
+    take it palm-up from below with the receiving hand, then let go with the giver."""
+    roles = ex.info["roles"]
+    obj, giver, recv = roles["target"], roles["giver"], roles["receiver"]
+    hh = half_height(ex, obj)
+    sgn = -1.0 if giver == "left" else 1.0  # the giver's fingers point toward the receiver's side
+    for _ in range(3):
+        if ex.time_left() < 8.0:
+            return
+        c = ex.pos(obj)
+        cands = []
+        for h in (np.pi / 2, np.pi / 3, 2 * np.pi / 3):
+            heading = sgn * h
+            if len(ex.obj(obj)["size"]) == 3:
+                yaw = yaw_of(ex.quat(obj))
+                heading = yaw + np.round((heading - yaw) / (np.pi / 2)) * (np.pi / 2)
+            p, R = top_grasp_flange_pose(c, hh, heading)
+            cands.append(ex.flange_to_wrist(make_transform(R, p)))
+        G = ex.most_reachable(giver, cands)
+        pre = G.copy()
+        pre[2, 3] += ex.uniform(*ex.style.approach_height)
+        yield from ex.move(giver, pre, hand=PREGRASP)
+        yield from ex.move(giver, G, scale=0.5)
+        yield from ex.hand_to(giver, CLOSED)
+        z0 = float(ex.pos(obj)[2])
+        up = G.copy()
+        up[2, 3] += 0.12
+        yield from ex.move(giver, up, scale=0.6)
+        if lifted(ex, giver, obj, z0, 0.06):
+            break
+        yield from ex.hand_to(giver, PREGRASP, 0.3)
+        yield from ex.move_by(giver, (0.0, 0.0, 0.05))
+    else:
+        return
+    meet = np.array([ex.uniform(0.46, 0.5), sgn * -0.02, z0 + 0.17])
+    W = ex.robot_wrist(giver)
+    carry = W.copy()
+    carry[:3, 3] += meet - ex.pos(obj)
+    yield from ex.move(giver, carry, scale=0.6)
+    yield from ex.wait(0.3)
+    # receiver: palm up under the object, fingers forward
+    c = ex.pos(obj)
+    cands = []
+    for yaw in (0.0, -sgn * 0.4, sgn * 0.4):
+        f = axis_angle_to_matrix([0.0, 0.0, 1.0], yaw) @ np.array([1.0, 0.0, 0.0])
+        R = hand_frame(f, [0.0, 0.0, -1.0])
+        p = c - R @ np.asarray(rm.grasp_point(hh))
+        cands.append(ex.flange_to_wrist(make_transform(R, p)))
+    Gr = ex.most_reachable(recv, cands)
+    below = Gr.copy()
+    below[2, 3] -= 0.08
+    yield from ex.move(recv, below, hand=PREGRASP)
+    yield from ex.move(recv, Gr, scale=0.4)
+    yield from ex.hand_to(recv, CLOSED)
+    yield from ex.wait(0.2)
+    q = ex.hand[giver].copy()
+    q[2:] = 0.0
+    yield from ex.hand_to(giver, q, 0.4)
+    yield from ex.hand_to(giver, PREGRASP, 0.3)
+    yield from ex.move_by(giver, (0.0, 0.0, 0.08), scale=0.5)
+    yield from hold(ex, 2.0)
+
+
+def lift_box(ex: Expert) -> Script:
+    """Flat hands on the box's two ends, squeeze, lift together."""
+    g = ex.refresh()["goal"]
+    half = [float(v) for v in g["half"]]
+    c = ex.pos("box")
+    Rb = ex.rot("box")
+    yb = Rb[:, 1] if Rb[1, 1] >= 0 else -Rb[:, 1]  # the box's long axis, pointing left
+    targets = {}
+    for side, s in (("left", 1.0), ("right", -1.0)):
+        n = s * yb  # outward normal of this hand's face
+        face = c + n * half[1]
+        mid = tip_offset(ex, side, OPEN, 2)
+        cands = []
+        for f in (np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, -0.6]), Rb[:, 0]):
+            f = f - np.dot(f, n) * n
+            f /= np.linalg.norm(f)
+            R = hand_frame(f, n)  # palm toward the box
+            contact = face + n * (0.0095 + 0.004) + [0.0, 0.0, -0.01]
+            cands.append(make_transform(R, contact - R @ (0.6 * mid)))
+        targets[side] = (ex.most_reachable(side, cands), n)
+    away = {s: T.copy() for s, (T, n) in targets.items()}
+    for s, (T, n) in targets.items():
+        away[s][:3, 3] += n * 0.06 + [0.0, 0.0, 0.04]
+    yield from ex.together(ex.move("left", away["left"], hand=OPEN), ex.move("right", away["right"], hand=OPEN))
+    yield from ex.hesitate()
+    touch = {s: T.copy() for s, (T, n) in targets.items()}
+    yield from ex.together(ex.move("left", touch["left"], scale=0.5), ex.move("right", touch["right"], scale=0.5))
+    squeeze = {s: T.copy() for s, (T, n) in targets.items()}
+    for s, (T, n) in targets.items():
+        squeeze[s][:3, 3] -= n * 0.03
+    yield from ex.together(ex.move("left", squeeze["left"], duration=0.5), ex.move("right", squeeze["right"], duration=0.5))
+    yield from ex.wait(0.2)
+    lift = {s: T.copy() for s, T in squeeze.items()}
+    for s in lift:
+        lift[s][2, 3] += 0.1
+    yield from ex.together(ex.move("left", lift["left"], duration=1.2), ex.move("right", lift["right"], duration=1.2))
+    yield from hold(ex, 2.0)
+
+
+# ============================================================================ Contact-rich
+def wipe_stain(ex: Expert) -> Script:
+    """Pick up the sponge, lay it flat on the stain and scrub over every dirty cell."""
+    side = task_side(ex, "sponge")
+    yield from park(ex, other(side))
+    Rs = ex.rot("sponge")
+    yaw_short = float(np.arctan2(Rs[1, 1], Rs[0, 1]))  # squeeze across the sponge's short side
+    heading = grasp_heading(side, ex.pos("sponge")[:2], np.pi, yaw_short)
+    ok = yield from grasp(ex, side, "sponge", lift=0.06, hand=PINCH, heading=heading)
+    if not ok:
+        return
+    hh = float(ex.obj("sponge")["size"][2])
+    for _ in range(4):
+        g = ex.refresh()["goal"]
+        cells = [np.asarray(c, dtype=np.float64) for c in g["dirty_cells"]]
+        if not cells or g["clean_fraction"] >= g["needed"] or ex.time_left() < 2.0:
+            break
+        R = ex.upright_wrist(side, "sponge")
+        here = ex.pos("sponge")
+        order = []
+        pool = list(cells)
+        while pool:
+            k = int(np.argmin([np.linalg.norm(p[:2] - here[:2]) for p in pool]))
+            here = pool.pop(k)
+            order.append(here)
+        first = order[0].copy()
+        first[2] = TABLE_Z + hh - 0.003  # press a little into the table
+        above = ex.wrist_for_object(side, "sponge", first + [0.0, 0.0, 0.04], R)
+        yield from ex.move(side, above, scale=0.7)
+        yield from ex.move(side, ex.wrist_for_object(side, "sponge", first, R), scale=0.4)
+        for p in order[1:]:
+            q = p.copy()
+            q[2] = TABLE_Z + hh - 0.003
+            yield from ex.move(side, ex.wrist_for_object(side, "sponge", q, R), scale=0.35)
+    yield from ex.move_by(side, (0.0, 0.0, 0.05), scale=0.6)
+    yield from hold(ex, 1.0)
+
+
+def insert_peg(ex: Expert) -> Script:
+    """Grasp the peg high, carry it over the hole, square it up with the hole, lower it in, let go."""
+    holder = ex.info["roles"]["receptacle"]
+    side = task_side(ex, "peg")
+    yield from park(ex, other(side))
+    g = ex.refresh()["goal"]
+    ph = float(ex.obj("peg")["size"][2])
+    for _ in range(3):
+        if ex.time_left() < 6.0:
+            return
+        if not (yield from grasp(ex, side, "peg", lift=0.14, hand=CLOSED, depth=-0.6 * ph, attempts=1)):
+            yield from ex.move_by(side, (0.0, 0.0, 0.03))
+            continue
+        hole = np.asarray(g["hole_center"], dtype=np.float64)  # top centre of the hole
+        Rh = quat_to_matrix(np.asarray(g["hole_quat"], dtype=np.float64))
+        Rp = ex.rot("peg")
+        # the peg's most vertical axis up, its faces turned onto the hole's (a quarter turn is alike)
+        R_off = ex.held_offset(side, "peg")[:3, :3]
+        k = int(np.argmax(np.abs(Rp[2])))
+        best, err = None, np.inf
+        for quarter in range(4):
+            for flip in (1.0, -1.0):
+                Rt = Rh @ axis_angle_to_matrix([0.0, 0.0, 1.0], quarter * np.pi / 2)
+                cand = _peg_target(Rt, k, flip)
+                e = float(np.arccos(np.clip((np.trace(cand.T @ Rp) - 1) / 2, -1, 1)))
+                if e < err:
+                    best, err = cand, e
+        R_w = best @ R_off.T
+        top = hole + [0.0, 0.0, ph + 0.02]
+        slipped = ex.dropped(side, "peg")
+        if not (yield from ex.move(side, ex.wrist_for_object(side, "peg", top + [0.0, 0.0, 0.04], R_w), scale=0.6,
+                                   abort=slipped)):
+            continue
+        yield from ex.move(side, ex.wrist_for_object(side, "peg", top, R_w), scale=0.4)
+        yield from ex.wait(0.2)
+        bottom = hole.copy()
+        bottom[2] = hole[2] - float(g["depth"]) + ph + 0.008
+        yield from ex.move(side, ex.wrist_for_object(side, "peg", bottom, R_w), scale=0.25)
+        yield from ex.wait(0.2)
+        q = ex.hand[side].copy()
+        q[2:] = 0.0
+        yield from ex.hand_to(side, q, 0.4)
+        yield from ex.hand_to(side, PREGRASP, 0.3)
+        yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.5)
+        yield from hold(ex, 1.5)
+        return
+
+
+def _peg_target(Rt: np.ndarray, k: int, flip: float) -> np.ndarray:
+    """A peg orientation whose local axis ``k`` is vertical (sign ``flip``), faces along ``Rt``'s."""
+    axes = [0, 1, 2]
+    others = [a for a in axes if a != k]
+    R = np.zeros((3, 3))
+    R[:, k] = Rt[:, 2] * flip
+    R[:, others[0]] = Rt[:, 0]
+    R[:, others[1]] = np.cross(R[:, k], R[:, others[0]]) if (k, others[0]) in ((0, 1), (1, 2), (2, 0)) else \
+        np.cross(R[:, others[0]], R[:, k])
+    if np.linalg.det(R) < 0:
+        R[:, others[1]] *= -1
+    return R
+
+
+SCRIPTS: dict[str, Callable[[Expert], Script]] = {
+    "pick_up_object": pick_up_object,
+    "place_on_plate": place_on_plate,
+    "place_in_bowl": place_in_bowl,
+    "ball_in_bucket": ball_in_bucket,
+    "stack_cubes": stack_cubes,
+    "pack_two_objects": pack_two_objects,
+    "push_to_target": push_to_target,
+    "press_button": press_button,
+    "close_laptop": close_laptop,
+    "open_drawer": open_drawer,
+    "upright_bottle": upright_bottle,
+    "pour_into_bowl": pour_into_bowl,
+    "handover": handover,
+    "lift_box": lift_box,
+    "wipe_stain": wipe_stain,
+    "insert_peg": insert_peg,
+}
