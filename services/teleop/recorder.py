@@ -1,0 +1,285 @@
+"""The recorder's library core: one task attempt -> one episode in the unified format. No bus here.
+
+Robot episodes are the curated episodes' format (``services.curation.episode_format``: head-camera
+RGB as ``rgb.mp4``, ``intrinsics.npy``, ``t_c_w.npy``, world-frame ``state.npy`` and ``action.npy``,
+``timestamps.npy``, ``depth.npy``) plus members only a robot has, added beside them in the same
+WebDataset sample rather than by changing that file:
+
+======================  ========================================================================
+member                  content
+======================  ========================================================================
+``chest_rgb.mp4``       chest camera video (H.264), same frames as ``rgb.mp4``
+``chest_depth.npy``     (T, H, W) float16 chest depth (m, 0 = no return)
+``chest_t_c_w.npy``     (T, 4, 4) chest world-to-camera extrinsics
+``chest_intrinsics.npy``(3, 3) chest K
+``joint_position.npy``  (T, 26) float32 measured joints, shared.robot.JOINT_NAMES order
+``joint_velocity.npy``  (T, 26) float32
+``joint_target.npy``    (T, 26) float32 commanded joint targets (controller output)
+``command.npy``         (T, 48) float32 commanded 48-D targets in the world frame (arbiter output)
+``intervention.npy``    (T,) bool: the frame belongs to a human-intervention segment
+``mode.npy``            (T,) uint8: 0 idle, 1 teleop, 2 policy, 3 intervention
+``robot.json``          task, seed, driver, success, reason, intervention segments, counters
+======================  ========================================================================
+
+``meta.json`` carries the success flag too (``quality.success``), so a reader that knows only the
+curated format still sees it. Frames are sampled at 30 Hz on simulated time (the stack calls
+:meth:`EpisodeRecorder.add` on the first control tick at or after each 1/30 s).
+
+Shards are written atomically (``ShardWriter``: ``.tar.tmp`` then rename), ``episodes_per_shard``
+episodes per shard.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.geometry import invert_transform
+from shared.layout import change_frame
+
+MODE_CODES = {"idle": 0, "teleop": 1, "policy": 2, "intervention": 3}
+FPS = 30.0
+SOURCE = "egosteer-sim"
+
+
+def _episode_format():
+    # The episode format may move to shared/episode.py (with a re-export in curation); prefer it.
+    try:
+        from shared import episode as ef  # type: ignore[attr-defined]
+    except ImportError:
+        from services.curation import episode_format as ef
+    return ef
+
+
+def _npy(a: np.ndarray) -> bytes:
+    b = io.BytesIO()
+    np.save(b, a, allow_pickle=False)
+    return b.getvalue()
+
+
+@dataclass
+class RobotEpisode:
+    """One recorded attempt: the unified :class:`Episode` plus the robot-only arrays."""
+
+    episode: Any  # services.curation.episode_format.Episode
+    chest_rgb: np.ndarray | None
+    chest_depth: np.ndarray | None
+    chest_T_c_w: np.ndarray
+    chest_K: np.ndarray
+    joint_position: np.ndarray
+    joint_velocity: np.ndarray
+    joint_target: np.ndarray
+    command: np.ndarray
+    intervention: np.ndarray
+    mode: np.ndarray
+    robot: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        return self.episode.key
+
+    @property
+    def success(self) -> bool:
+        return bool(self.robot.get("success", False))
+
+    def to_sample(self) -> dict[str, bytes]:
+        ef = _episode_format()
+        out = ef.episode_to_sample(self.episode)
+        if self.chest_rgb is not None and len(self.chest_rgb):
+            out["chest_rgb.mp4"] = ef.encode_mp4(self.chest_rgb, self.episode.fps)
+        if self.chest_depth is not None:
+            out["chest_depth.npy"] = _npy(np.asarray(self.chest_depth, np.float16))
+        out["chest_t_c_w.npy"] = _npy(np.asarray(self.chest_T_c_w, np.float64))
+        out["chest_intrinsics.npy"] = _npy(np.asarray(self.chest_K, np.float64))
+        out["joint_position.npy"] = _npy(np.asarray(self.joint_position, np.float32))
+        out["joint_velocity.npy"] = _npy(np.asarray(self.joint_velocity, np.float32))
+        out["joint_target.npy"] = _npy(np.asarray(self.joint_target, np.float32))
+        out["command.npy"] = _npy(np.asarray(self.command, np.float32))
+        out["intervention.npy"] = _npy(np.asarray(self.intervention, bool))
+        out["mode.npy"] = _npy(np.asarray(self.mode, np.uint8))
+        out["robot.json"] = json.dumps(self.robot, default=_jsonable).encode()
+        return out
+
+    @classmethod
+    def from_sample(cls, key: str, members: dict[str, bytes], decode_rgb: bool = False) -> "RobotEpisode":
+        ef = _episode_format()
+        ep = ef.sample_to_episode(key, members, decode_rgb)
+
+        def npy(name: str) -> np.ndarray | None:
+            return np.load(io.BytesIO(members[name]), allow_pickle=False) if name in members else None
+
+        chest = members.get("chest_rgb.mp4")
+        return cls(
+            episode=ep,
+            chest_rgb=ef.decode_mp4(chest) if (decode_rgb and chest) else None,
+            chest_depth=npy("chest_depth.npy"),
+            chest_T_c_w=npy("chest_t_c_w.npy"),
+            chest_K=npy("chest_intrinsics.npy"),
+            joint_position=npy("joint_position.npy"),
+            joint_velocity=npy("joint_velocity.npy"),
+            joint_target=npy("joint_target.npy"),
+            command=npy("command.npy"),
+            intervention=npy("intervention.npy"),
+            mode=npy("mode.npy"),
+            robot=json.loads(members["robot.json"]) if "robot.json" in members else {},
+        )
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+class EpisodeRecorder:
+    """Collects the 30 Hz frames of one attempt (the stack calls begin / add / end)."""
+
+    def __init__(self, *, cameras: tuple[str, ...] = ("head", "chest"), depth: bool = True, keep_failures: bool = True,
+                 attempt_label: str = "") -> None:
+        self.cameras = cameras
+        self.depth = depth
+        self.keep_failures = keep_failures
+        self.attempt_label = attempt_label
+        self._rows: dict[str, list[Any]] = {}
+        self._meta: dict[str, Any] = {}
+        self.last: RobotEpisode | None = None
+
+    def begin(self, stack: Any, task: str, seed: int, driver: str) -> None:
+        sim = stack.sim
+        info = sim.privileged()
+        self._rows = {k: [] for k in ("t", "head_rgb", "chest_rgb", "head_depth", "chest_depth", "head_T", "chest_T",
+                                      "state", "command", "q", "qd", "qt", "intervention", "mode")}
+        K = {c: sim.camera_calibration(c)[0] for c in ("head", "chest")}
+        self._meta = {"task": task, "seed": int(seed), "driver": driver, "instruction": sim.instruction,
+                      "instructions": list(info.get("instructions", [])), "category": info.get("category", ""),
+                      "K": K, "image_size": list(sim.image_size) if sim.image_size else None,
+                      "hand": info.get("hand", "")}
+
+    def add(self, stack: Any, t: float, frames: dict[str, Any] | None, view: Any, cmd: np.ndarray, out: Any) -> None:
+        sim = stack.sim
+        r = self._rows
+        r["t"].append(int(round(t * 1e9)))
+        frames = frames or {}
+        for cam in ("head", "chest"):
+            f = frames.get(cam)
+            if f is not None:
+                r[f"{cam}_rgb"].append(f.rgb)
+                r[f"{cam}_depth"].append(f.depth.astype(np.float16) if (self.depth and f.depth is not None) else None)
+                r[f"{cam}_T"].append(f.T_c_w)
+            else:
+                r[f"{cam}_rgb"].append(None)
+                r[f"{cam}_depth"].append(None)
+                r[f"{cam}_T"].append(sim.camera_calibration(cam)[1])
+        r["state"].append(sim.hand_state())
+        r["command"].append(change_frame(view.command_state, invert_transform(stack.T_c_w)))
+        js = sim.joint_state()
+        r["q"].append(js.position)
+        r["qd"].append(js.velocity)
+        r["qt"].append(np.asarray(cmd, dtype=np.float64))
+        r["intervention"].append(bool(out.intervention))
+        r["mode"].append(MODE_CODES.get(getattr(out.mode, "value", str(out.mode)), 0))
+
+    def end(self, stack: Any, result: Any) -> RobotEpisode | None:
+        ef = _episode_format()
+        r, m = self._rows, self._meta
+        T = len(r["t"])
+        if T == 0 or (not result.success and not self.keep_failures):
+            self.last = None
+            return None
+        state = np.stack(r["state"])
+        action = np.concatenate([state[1:], state[-1:]], axis=0)  # action[t] = state[t+1]
+        head = [x for x in r["head_rgb"] if x is not None]
+        chest = [x for x in r["chest_rgb"] if x is not None]
+        hd = [x for x in r["head_depth"] if x is not None]
+        cd = [x for x in r["chest_depth"] if x is not None]
+        key = ef.make_key(m["task"], f"s{m['seed']:06d}", m["driver"], self.attempt_label)
+        robot_meta = {"task": m["task"], "seed": m["seed"], "driver": m["driver"], "success": bool(result.success),
+                      "reason": result.reason, "instruction": m["instruction"], "category": m["category"],
+                      "hand": m["hand"], "interventions": [list(x) for x in result.interventions],
+                      "intervention_frames": int(np.sum(r["intervention"])), "sim_time": result.sim_time,
+                      "fps": FPS, "joint_names": list(__import__("shared.robot", fromlist=["JOINT_NAMES"]).JOINT_NAMES),
+                      "cameras": list(self.cameras), "status": result.status}
+        instructions = [m["instruction"]] + [s for s in m["instructions"] if s != m["instruction"]]
+        ep = ef.Episode(
+            key=key, K=np.asarray(m["K"]["head"], np.float64), T_c_w=np.stack(r["head_T"]), state=state, action=action,
+            hand_valid=np.ones((T, 2), bool), timestamps_ns=np.asarray(r["t"], np.int64), fps=FPS,
+            instructions=instructions, instruction_source="native",
+            source={"dataset": SOURCE, "task": m["task"], "seed": m["seed"], "driver": m["driver"], "robot": "sim"},
+            provenance={"recorder": "services.teleop.recorder", "format": "unified+robot", "rate_hz": FPS},
+            quality={"success": bool(result.success), "reason": result.reason,
+                     "intervention_frames": int(np.sum(r["intervention"]))},
+            rgb=np.stack(head) if len(head) == T else None,
+            depth=np.stack(hd) if (self.depth and len(hd) == T) else None,
+            image_size=tuple(m["image_size"]) if m["image_size"] else None,
+        )
+        self.last = RobotEpisode(
+            episode=ep,
+            chest_rgb=np.stack(chest) if len(chest) == T else None,
+            chest_depth=np.stack(cd) if (self.depth and len(cd) == T) else None,
+            chest_T_c_w=np.stack(r["chest_T"]), chest_K=np.asarray(m["K"]["chest"], np.float64),
+            joint_position=np.stack(r["q"]), joint_velocity=np.stack(r["qd"]), joint_target=np.stack(r["qt"]),
+            command=np.stack(r["command"]), intervention=np.asarray(r["intervention"], bool),
+            mode=np.asarray(r["mode"], np.uint8), robot=robot_meta,
+        )
+        return self.last
+
+
+class RobotShardWriter:
+    """Episodes into ``{out_dir}/{prefix}-{n:05d}.tar``, ``episodes_per_shard`` per shard, atomically."""
+
+    def __init__(self, out_dir: str | Path, prefix: str = "robot", episodes_per_shard: int = 32) -> None:
+        self.out_dir = Path(out_dir)
+        self.prefix = prefix
+        self.per_shard = max(1, int(episodes_per_shard))
+        self.shards: list[str] = []
+        self._writer: Any = None
+        self._count = 0
+        self._index = 0
+        os.makedirs(self.out_dir, exist_ok=True)
+        while (self.out_dir / f"{prefix}-{self._index:05d}.tar").exists():  # never overwrite earlier runs
+            self._index += 1
+
+    def write(self, ep: RobotEpisode) -> None:
+        ef = _episode_format()
+        if self._writer is None:
+            path = str(self.out_dir / f"{self.prefix}-{self._index:05d}.tar")
+            self._writer = ef.ShardWriter(path)
+            self._index += 1
+        self._writer.write_sample(ep.key, ep.to_sample())
+        self._count += 1
+        if self._count >= self.per_shard:
+            self.close()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self.shards.append(self._writer.path)
+            self._writer = None
+            self._count = 0
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            self._writer.abort()
+            self._writer = None
+
+    def __enter__(self) -> "RobotShardWriter":
+        return self
+
+    def __exit__(self, exc_type: Any, *_: Any) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def read_robot_shard(path: str | Path, decode_rgb: bool = False) -> list[RobotEpisode]:
+    ef = _episode_format()
+    return [RobotEpisode.from_sample(k, m, decode_rgb) for k, m in ef.iter_samples(str(path))]
