@@ -46,7 +46,10 @@ class MetricsSink:
             from shared.bus.node import Node
             from shared.schemas import TrainerMetrics
 
-            cfg = BusConfig.from_env(connect=connect, robot_id=robot_id, shm=False)
+            # A client normally retries its router forever; a trainer must not hang at start on a
+            # wrong endpoint, so this session gives up after a few seconds (and the run goes on).
+            cfg = BusConfig.from_env(connect=connect, robot_id=robot_id, shm=False,
+                                     extra={"connect/timeout_ms": 3000, "connect/exit_on_failure": True})
             self._node = Node("trainer", cfg)
             self._node.declare_alive()
             self._pub = self._node.publisher(self._node.topics.trainer_metrics, TrainerMetrics)

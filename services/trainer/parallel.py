@@ -229,10 +229,10 @@ def parallelize(model: nn.Module, info: DistInfo, mesh: Any, *, precision: torch
     if compile:
         # Each layer's forward is its own closure: dynamo keeps one cache entry per layer (and per
         # dynamic-shape generalisation), so the limit must cover the deepest stack of one kind.
-        import torch._dynamo
+        import torch._dynamo as dynamo  # (a bare "import torch._dynamo" would make torch local here)
 
         deepest = max(len(v) for v in units.values())
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 2 * deepest + 8)
+        dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 2 * deepest + 8)
         for kind in ("text", "vision", "action_expert", "world_model"):
             for m in units[kind]:
                 m.forward = torch.compile(m.forward)

@@ -1,0 +1,74 @@
+"""Resume after SIGKILL: the same next batches and bit-identical losses as an uninterrupted run."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+import yaml
+
+from trainer_helpers import REPO, base_config, read_metrics, subprocess_env
+
+pytestmark = pytest.mark.slow
+
+
+def _config(tmp: Path, name: str, shard_sets, vlm_dir) -> Path:
+    cfg = base_config(tmp / name, {"a": shard_sets["a"], "b": shard_sets["b"]}, **{
+        "optim.steps": 6, "checkpoint.every": 2, "checkpoint.keep": 5, "log.batch_digest": True,
+        "data.num_workers": 2, "data.streams": 2, "data.buffer_size": 16, "vlm.path": str(vlm_dir),
+        "log.peak_flops": 1e11, "parallel.gc_interval": 2, "model.overrides": {"flow": {"train_max_delay": 5}},
+    })
+    p = tmp / f"{name}.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def _cmd(cfg: Path) -> list[str]:
+    return [sys.executable, "-m", "services.trainer.cli", "run", str(cfg)]
+
+
+def _last_by_step(recs: list[dict]) -> dict[int, dict]:
+    return {r["step"]: r for r in recs}  # a re-run step after resume overwrites the killed attempt's line
+
+
+def test_resume_after_sigkill_is_bit_for_bit(tmp_path, shard_sets, vlm_dir):
+    a_cfg = _config(tmp_path, "a", shard_sets, vlm_dir)
+    b_cfg = _config(tmp_path, "b", shard_sets, vlm_dir)
+    env = subprocess_env()
+    done = subprocess.run(_cmd(a_cfg), cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
+
+    log = open(tmp_path / "b.log", "w")
+    p = subprocess.Popen(_cmd(b_cfg), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    latest = tmp_path / "b" / "checkpoints" / "latest"
+    deadline = time.monotonic() + 180
+    while not latest.is_file() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert latest.is_file(), (tmp_path / "b.log").read_text()[-3000:]
+    children = psutil.Process(p.pid).children(recursive=True)
+    p.send_signal(signal.SIGKILL)
+    p.wait(30)
+    log.close()
+    killed_at = latest.read_text().strip()
+    assert killed_at != "step_000006", "the run finished before it could be killed"
+    # the loader workers notice their trainer is gone and exit (no orphans left behind)
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, [c.pid for c in alive]
+
+    again = subprocess.run(_cmd(b_cfg), cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-4000:]
+    assert f"resumed from" in again.stdout + again.stderr
+
+    ref = _last_by_step(read_metrics(tmp_path / "a"))
+    got = _last_by_step(read_metrics(tmp_path / "b"))
+    assert sorted(got) == sorted(ref) == list(range(1, 7))
+    resumed_from = int(killed_at.split("_")[1])
+    for step in range(resumed_from + 1, 7):
+        assert got[step]["digests"] == ref[step]["digests"], step  # the same next batches
+        assert got[step]["loss"] == ref[step]["loss"], step  # bit for bit
+        assert got[step]["grad_norm"] == ref[step]["grad_norm"], step
