@@ -40,6 +40,7 @@ class EvalConfig:
     paraphrase: Callable[[str, str, int], str] | None = None  # (task, instruction, seed) -> unseen paraphrase
     video_dir: Path | None = None
     num_steps: int | None = None
+    max_time_s: float | None = None  # cut trials short (tests); default: each task's time limit
 
 
 def check_tasks(tasks: Sequence[str]) -> list[str]:
@@ -140,10 +141,6 @@ class Evaluator:
         def on_tick(stack: Any, out: Any) -> None:
             if "priv0" not in state:
                 state["priv0"] = stack.sim.privileged()
-                instr = stack.sim.instruction
-                if cfg.paraphrase is not None:
-                    instr = cfg.paraphrase(task, instr, seed)
-                state["instruction"] = instr
 
         try:
             # The instruction is known only after reset: peek it with a cheap reset of the same seed.
@@ -163,7 +160,7 @@ class Evaluator:
 
                 self.driver.observe = observe  # type: ignore[method-assign]
             res = self.stack.run_episode(task, seed, driver="policy", instruction_level=cfg.instruction_level,
-                                         on_tick=on_tick)
+                                         on_tick=on_tick, max_time=cfg.max_time_s)
             priv1 = self.stack.sim.privileged()
             ro, moved = right_object(state.get("priv0", priv1), priv1)
             progress = float(res.status.get("progress", 0.0))

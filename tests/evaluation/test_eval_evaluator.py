@@ -1,0 +1,84 @@
+"""The evaluator: reproducible counts on a fixed policy, clear refusals, crashed trials recorded."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator, check_checkpoint, check_tasks, right_object
+from services.evaluation.report import markdown, summarize, write
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def fixed_checkpoint(tmp_path_factory) -> Path:
+    """A fixed (freshly initialised, seeded) tiny policy: the evaluator must count it identically twice."""
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    out = tmp_path_factory.mktemp("ck") / "fixed"
+    save_checkpoint(out, build_model(cfg, seed=0), default_transform(cfg), metadata={"step": 0})
+    return out
+
+
+def test_counts_are_reproducible(fixed_checkpoint):
+    cfg = EvalConfig(tasks=["press_button"], trials=2, max_time_s=2.0)
+    runs = []
+    for _ in range(2):
+        trials, summary = Evaluator(fixed_checkpoint, cfg).run()
+        runs.append([(t.task, t.seed, t.success, round(t.progress, 6), t.reason, t.instruction) for t in trials])
+        executor = trials[0].extra["executor"]
+        assert executor["chunks"] > 0 and executor["idle_ticks"] == 0, "RTC at delay 4: no execution pauses"
+    assert runs[0] == runs[1]
+    assert summary["tasks"]["press_button"]["trials"] == 2
+
+
+def test_refusals_before_any_trial(fixed_checkpoint, tmp_path):
+    with pytest.raises(EvalError, match="valid tasks"):
+        check_tasks(["no_such_task"])
+    with pytest.raises(EvalError, match="trained for delays up to"):
+        Evaluator(fixed_checkpoint, EvalConfig(tasks=["press_button"], latency_steps=7))
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    cfg = json.loads((fixed_checkpoint / "config.json").read_text())
+    cfg_s = json.dumps(cfg).replace('"action_dim": 48', '"action_dim": 52')
+    (bad / "config.json").write_text(cfg_s)
+    if '"action_dim": 52' in cfg_s:
+        with pytest.raises(EvalError, match="52-D actions"):
+            check_checkpoint(bad, 4)
+    with pytest.raises(EvalError, match="not a checkpoint"):
+        check_checkpoint(tmp_path / "missing", 4)
+
+
+def test_a_crashing_trial_is_recorded_and_evaluation_goes_on(fixed_checkpoint, tmp_path):
+    ev = Evaluator(fixed_checkpoint, EvalConfig(tasks=["press_button"], trials=2, max_time_s=1.0))
+    calls = {"n": 0}
+    real = ev.stack.run_episode
+
+    def flaky(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("simulator exploded")
+        return real(*a, **kw)
+
+    ev.stack.run_episode = flaky
+    trials, summary = ev.run()
+    assert [t.reason for t in trials][0] == "error" and "simulator exploded" in trials[0].error
+    assert trials[1].reason in ("timeout", "success", "failure")
+    assert summary["tasks"]["press_button"]["errors"] == 1
+    js, md = write(tmp_path, trials, summary)
+    assert "press_button" in md.read_text() and json.loads(js.read_text())["summary"]["overall"]["trials"] == 2
+
+
+def test_right_object_scoring():
+    p0 = {"roles": {"target": "red_cube"}, "objects": {"red_cube": {"kind": "cube", "color": "red", "pos": [0, 0, 0]},
+                                                       "blue_cube": {"kind": "cube", "color": "blue", "pos": [1, 0, 0]},
+                                                       "plate": {"kind": "plate", "color": "green", "pos": [2, 0, 0]}}}
+    moved_target = {**p0, "objects": {**p0["objects"], "red_cube": {**p0["objects"]["red_cube"], "pos": [0, 0, 0.2]}}}
+    assert right_object(p0, moved_target) == (True, [])
+    moved_wrong = {**p0, "objects": {**p0["objects"], "blue_cube": {**p0["objects"]["blue_cube"], "pos": [1, 0.1, 0]}}}
+    assert right_object(p0, moved_wrong) == (False, ["blue_cube"])
+    s = summarize([])
+    assert "tasks" in s and markdown(s)
