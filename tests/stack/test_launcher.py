@@ -9,17 +9,9 @@ import time
 import pytest
 import yaml
 
-from services.launcher import ServiceDied, make_stack, select, load_stack
+from services.launcher import ServiceDied, free_port, load_stack, make_stack, select
 
 pytestmark = pytest.mark.bus
-
-
-def free_port():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_only_pulls_in_dependencies(repo_root):
