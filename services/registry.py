@@ -15,6 +15,10 @@ SERVICES: dict[str, str] = {
     "simulator": "services.simulator.service:SimulatorService",
     "curation-api": "services.curation.service:CurationAPIService",
     "curation-worker": "services.curation.worker:CurationWorkerService",
+    "controller": "services.controller.service:ControllerService",
+    "teleop": "services.teleop.service:GloveBridgeService",
+    "arbiter": "services.teleop.arbiter_service:ArbiterService",
+    "recorder": "services.teleop.recorder_service:RecorderService",
 }
 
 

@@ -119,3 +119,46 @@ def arm_limits(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
     names = robot.ARM_JOINT_NAMES["left"] + robot.ARM_JOINT_NAMES["right"]
     r = np.array([model.jnt_range[model.joint(n).id] for n in names])
     return r[:, 0].copy(), r[:, 1].copy()
+
+
+class RobotFK:
+    """The 48-D hand state (shared.layout) from the 26 joints, for services that only see joints.
+
+    Uses the full robot model (arms and hands, distal couplings applied) and the same wrist and
+    fingertip sites as the simulator's ground truth, so FK of measured joints equals the simulator's
+    ``hand_state`` up to the couplings' compliance.
+    """
+
+    def __init__(self, model: mujoco.MjModel | None = None) -> None:
+        from services.simulator import robot_mjcf as rm
+
+        self.model = model if model is not None else build_hand_model()
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._q = np.array([m.joint(n).qposadr[0] for n in robot.JOINT_NAMES])
+        self._distal = []
+        for s in SIDES:
+            for f, src in (("thumb", "thumb_flex"), ("index", "index"), ("middle", "middle"), ("ring", "ring"),
+                           ("little", "little")):
+                c = rm.THUMB_COUPLING if f == "thumb" else rm.FINGER_COUPLING
+                self._distal.append((m.joint(f"{s}_hand_{f}_distal").qposadr[0], m.joint(f"{s}_hand_{src}").qposadr[0], c))
+        self._wrist = {s: m.site(robot.WRIST_SITE[s]).id for s in SIDES}
+        self._tips = {s: np.array([m.site(n).id for n in robot.FINGERTIP_SITES[s]]) for s in SIDES}
+
+    def state(self, q26: np.ndarray) -> np.ndarray:
+        """48-D world-frame (robot base) state of joint vector ``q26``."""
+        from shared.layout import state_vector
+
+        d = self.data
+        d.qpos[self._q] = np.asarray(q26, dtype=np.float64)
+        for dst, src, c in self._distal:
+            d.qpos[dst] = c * d.qpos[src]
+        mujoco.mj_kinematics(self.model, d)
+        parts = []
+        for s in SIDES:
+            w = self._wrist[s]
+            R = d.site_xmat[w].reshape(3, 3).copy()
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, d.site_xpos[w]
+            parts += [T, (d.site_xpos[self._tips[s]] - d.site_xpos[w]) @ R]
+        return state_vector(*parts)

@@ -153,39 +153,56 @@ class EpisodeRecorder:
         self.last: RobotEpisode | None = None
 
     def begin(self, stack: Any, task: str, seed: int, driver: str) -> None:
+        """Start an attempt (in-process stack)."""
         sim = stack.sim
         info = sim.privileged()
+        K = {c: sim.camera_calibration(c)[0] for c in ("head", "chest")}
+        self.begin_meta({"task": task, "seed": int(seed), "driver": driver, "instruction": sim.instruction,
+                         "instructions": list(info.get("instructions", [])), "category": info.get("category", ""),
+                         "K": K, "image_size": list(sim.image_size) if sim.image_size else None,
+                         "hand": info.get("hand", "")})
+
+    def begin_meta(self, meta: dict[str, Any]) -> None:
+        """Start an attempt from its metadata (task, seed, driver, instruction(s), K per camera, image_size)."""
         self._rows = {k: [] for k in ("t", "head_rgb", "chest_rgb", "head_depth", "chest_depth", "head_T", "chest_T",
                                       "state", "command", "q", "qd", "qt", "intervention", "mode")}
-        K = {c: sim.camera_calibration(c)[0] for c in ("head", "chest")}
-        self._meta = {"task": task, "seed": int(seed), "driver": driver, "instruction": sim.instruction,
-                      "instructions": list(info.get("instructions", [])), "category": info.get("category", ""),
-                      "K": K, "image_size": list(sim.image_size) if sim.image_size else None,
-                      "hand": info.get("hand", "")}
+        self._meta = dict(meta)
 
     def add(self, stack: Any, t: float, frames: dict[str, Any] | None, view: Any, cmd: np.ndarray, out: Any) -> None:
+        """One 30 Hz frame from the in-process stack."""
         sim = stack.sim
-        r = self._rows
-        r["t"].append(int(round(t * 1e9)))
         frames = frames or {}
+        cams = {}
         for cam in ("head", "chest"):
             f = frames.get(cam)
-            if f is not None:
-                r[f"{cam}_rgb"].append(f.rgb)
-                r[f"{cam}_depth"].append(f.depth.astype(np.float16) if (self.depth and f.depth is not None) else None)
-                r[f"{cam}_T"].append(f.T_c_w)
-            else:
-                r[f"{cam}_rgb"].append(None)
-                r[f"{cam}_depth"].append(None)
-                r[f"{cam}_T"].append(sim.camera_calibration(cam)[1])
-        r["state"].append(sim.hand_state())
-        r["command"].append(change_frame(view.command_state, invert_transform(stack.T_c_w)))
+            cams[cam] = (f.rgb, f.depth, f.T_c_w) if f is not None else (None, None, sim.camera_calibration(cam)[1])
         js = sim.joint_state()
-        r["q"].append(js.position)
-        r["qd"].append(js.velocity)
-        r["qt"].append(np.asarray(cmd, dtype=np.float64))
-        r["intervention"].append(bool(out.intervention))
-        r["mode"].append(MODE_CODES.get(getattr(out.mode, "value", str(out.mode)), 0))
+        self.add_row(int(round(t * 1e9)), cams, sim.hand_state(),
+                     change_frame(view.command_state, invert_transform(stack.T_c_w)), js.position, js.velocity, cmd,
+                     bool(out.intervention), getattr(out.mode, "value", str(out.mode)))
+
+    def add_row(self, t_ns: int, cams: dict[str, tuple[Any, Any, np.ndarray]], state_world: np.ndarray,
+                command_world: np.ndarray, q: np.ndarray, qd: np.ndarray, q_target: np.ndarray, intervention: bool,
+                mode: str) -> None:
+        """One frame: ``cams[cam] = (rgb or None, depth or None, T_c_w)``; states in the world frame."""
+        r = self._rows
+        r["t"].append(int(t_ns))
+        for cam in ("head", "chest"):
+            rgb, depth, T = cams.get(cam, (None, None, np.eye(4)))
+            r[f"{cam}_rgb"].append(rgb)
+            r[f"{cam}_depth"].append(np.asarray(depth).astype(np.float16) if (self.depth and depth is not None) else None)
+            r[f"{cam}_T"].append(np.asarray(T, dtype=np.float64))
+        r["state"].append(np.asarray(state_world, dtype=np.float64))
+        r["command"].append(np.asarray(command_world, dtype=np.float64))
+        r["q"].append(np.asarray(q, dtype=np.float64))
+        r["qd"].append(np.asarray(qd, dtype=np.float64))
+        r["qt"].append(np.asarray(q_target, dtype=np.float64))
+        r["intervention"].append(bool(intervention))
+        r["mode"].append(MODE_CODES.get(mode, 0))
+
+    @property
+    def frames(self) -> int:
+        return len(self._rows.get("t", []))
 
     def end(self, stack: Any, result: Any) -> RobotEpisode | None:
         ef = _episode_format()

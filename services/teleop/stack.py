@@ -161,6 +161,8 @@ class RobotStack:
         if recorder is not None:
             recorder.begin(self, task, seed, driver)
         policy = arb.policy
+        if policy is not None and hasattr(policy, "set_instruction"):
+            policy.set_instruction(sim.instruction)
         next_frame = 0.0
         ticks = frames = 0
         finished_at: float | None = None

@@ -1,0 +1,100 @@
+"""How the arbiter gets action chunks in one process (evaluation, DAgger) rather than over the bus.
+
+The arbiter calls ``request(req, state, t)`` when the RTC schedule asks for a chunk and ``poll(t)``
+every tick. In process, inference runs at once (simulated time stands still while the model
+thinks) and the chunk is *delivered* ``latency_steps`` action steps later, so the executor sees
+exactly the deployment timing (the paper's d = 4) however fast or slow the CPU is.
+
+- :class:`FunctionPolicy`: any ``fn(step, state, prefix) -> (h, 48)`` absolute chunk (tests, scripted
+  baselines);
+- :class:`RuntimePolicy`: a :class:`services.policy.runtime.PolicyRuntime` (the served model, no bus),
+  fed the cameras at 30 Hz by the stack (``observe``) on simulated time.
+- Over the bus: :class:`services.teleop.arbiter_service.BusPolicy` (PolicyClient).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from services.teleop.rtc import ChunkRequest
+from shared.layout import CONTROL_HZ
+
+
+class _Delayed:
+    """Delivers a chunk requested at action step s once the clock reaches step s + latency.
+
+    Steps are ``floor(t * action_hz)`` with ``t`` from the episode start, as the arbiter counts them
+    in the in-process stack, so the arrival lands exactly on the first tick of the due step.
+    """
+
+    def __init__(self, latency_steps: int, action_hz: float) -> None:
+        self.latency = int(latency_steps)
+        self.hz = float(action_hz)
+        self._queue: list[tuple[int, Any]] = []
+        self.counts: Counter[str] = Counter()
+
+    def _push(self, step: int, chunk: Any) -> None:
+        self._queue.append((step + self.latency, chunk))
+
+    def poll(self, t: float) -> list[Any]:
+        now = int(np.floor(t * self.hz + 1e-6))
+        due = [c for when, c in self._queue if when <= now]
+        self._queue = [(when, c) for when, c in self._queue if when > now]
+        return due
+
+    def reset(self) -> None:
+        self._queue.clear()
+
+
+class FunctionPolicy(_Delayed):
+    """Chunks from a plain function; delivered ``latency_steps`` action steps after the request."""
+
+    def __init__(self, fn: Callable[[int, np.ndarray, np.ndarray], np.ndarray], latency_steps: int = 4,
+                 action_hz: float = CONTROL_HZ) -> None:
+        super().__init__(latency_steps, action_hz)
+        self.fn = fn
+
+    def request(self, req: ChunkRequest, state: np.ndarray, t: float) -> None:
+        self.counts["requests"] += 1
+        self._push(req.step, (req.step, np.asarray(self.fn(req.step, state, req.prefix), dtype=np.float64)))
+
+
+class RuntimePolicy(_Delayed):
+    """A :class:`~services.policy.runtime.PolicyRuntime` driven on simulated time."""
+
+    def __init__(self, runtime: Any, latency_steps: int = 4, action_hz: float = CONTROL_HZ,
+                 instruction: str | None = None) -> None:
+        super().__init__(latency_steps, action_hz)
+        self.runtime = runtime
+        self._now = 0.0
+        runtime.clock = lambda: self._now  # frame ages are judged on simulated time
+        self.instruction = instruction
+
+    def set_instruction(self, text: str) -> None:
+        if self.instruction is None:
+            self.runtime.set_instruction(text)
+
+    def observe(self, frames: dict[str, Any], t: float) -> None:
+        self._now = t
+        for cam, f in frames.items():
+            self.runtime.observe_frame(cam, f.rgb, f.K, t=t, stamp_ns=int(t * 1e9))
+
+    def request(self, req: ChunkRequest, state: np.ndarray, t: float) -> None:
+        from services.policy.protocol import InferenceRequest, RequestError
+
+        self._now = t
+        self.counts["requests"] += 1
+        try:
+            ir = InferenceRequest(robot_id=self.runtime.robot_id, step=req.step, state=state, delay=req.delay,
+                                  prefix=req.prefix if req.delay else np.zeros((0, 48)), instruction=self.instruction)
+            self._push(req.step, self.runtime.infer(ir))
+        except RequestError as e:
+            self.counts[f"refused_{e.cause}"] += 1
+
+    def reset(self) -> None:
+        super().reset()
+        self.runtime.reset()
