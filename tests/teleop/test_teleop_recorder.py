@@ -1,0 +1,99 @@
+"""A recorded episode reads back with the webdataset library and as a LeRobot v3.0 dataset."""
+
+import json
+
+import numpy as np
+import pytest
+
+from services.teleop.recorder import EpisodeRecorder, RobotShardWriter, read_robot_shard
+from services.teleop.stack import RobotStack
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("robot")
+    st = RobotStack(image_size=(160, 120))
+    eps = []
+    with RobotShardWriter(out, "t", episodes_per_shard=8) as w:
+        for seed in (0, 1):
+            rec = EpisodeRecorder()
+            r = st.run_episode("press_button", seed, recorder=rec)
+            assert r.success
+            w.write(r.episode)
+            eps.append(r.episode)
+    return w.shards, eps
+
+
+def test_episode_has_every_stream_at_30hz(recorded):
+    shards, eps = recorded
+    ep = eps[0]
+    T = len(ep.episode)
+    assert T > 30
+    dt = np.diff(ep.episode.timestamps_ns) / 1e9
+    assert np.all(np.abs(dt - 1 / 30) < 0.011), "30 Hz on the 100 Hz control clock"
+    assert ep.episode.rgb.shape == (T, 120, 160, 3) and ep.chest_rgb.shape == (T, 120, 160, 3)
+    assert ep.episode.depth.shape == (T, 120, 160) and ep.chest_depth.shape == (T, 120, 160)
+    assert ep.episode.T_c_w.shape == (T, 4, 4) and ep.chest_T_c_w.shape == (T, 4, 4)
+    assert ep.joint_position.shape == (T, 26) and ep.joint_target.shape == (T, 26)
+    assert ep.command.shape == (T, 48) and ep.intervention.shape == (T,) and not ep.intervention.any()
+    assert ep.episode.instructions and ep.robot["success"] is True
+    assert np.allclose(ep.episode.action[:-1], ep.episode.state[1:])
+
+
+def test_shard_reads_back_with_webdataset(recorded):
+    import webdataset as wds
+
+    from services.curation.episode_format import from_webdataset
+
+    shards, eps = recorded
+    samples = list(wds.WebDataset(shards, shardshuffle=False))
+    assert [s["__key__"] for s in samples] == [e.key for e in eps]
+    s = samples[0]
+    for member in ("rgb.mp4", "chest_rgb.mp4", "depth.npy", "joint_position.npy", "intervention.npy", "robot.json",
+                   "meta.json", "state.npy", "t_c_w.npy"):
+        assert member in s
+    ep = from_webdataset(s, decode_rgb=True)
+    assert ep.rgb.shape[0] == len(ep) and json.loads(s["robot.json"])["success"]
+    assert json.loads(s["meta.json"])["quality"]["success"] is True
+    back = read_robot_shard(shards[0], decode_rgb=True)
+    assert np.allclose(back[0].joint_position, eps[0].joint_position, atol=1e-5)
+
+
+def test_exports_a_lerobot_v3_dataset(recorded, tmp_path):
+    import av
+    import pyarrow.parquet as pq
+
+    from services.teleop.lerobot_export import export_lerobot
+
+    shards, eps = recorded
+    root = tmp_path / "lerobot"
+    info = export_lerobot(read_robot_shard(shards[0], decode_rgb=True), root)
+    # the v3.0 layout
+    for rel in ("meta/info.json", "meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
+                "data/chunk-000/file-000.parquet", "videos/observation.images.head/chunk-000/file-000.mp4",
+                "videos/observation.images.chest/chunk-000/file-000.mp4"):
+        assert (root / rel).is_file(), rel
+    meta = json.loads((root / "meta/info.json").read_text())
+    assert meta["codebase_version"] == "v3.0" and meta["total_episodes"] == 2
+    assert meta["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet").to_pydict()
+    n = sum(len(e.episode) for e in eps)
+    assert len(data["index"]) == n == meta["total_frames"] and data["index"] == list(range(n))
+    assert len(data["observation.state"][0]) == 48 and len(data["action.joint_target"][0]) == 26
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    assert episodes["dataset_from_index"] == [0, len(eps[0].episode)]
+    assert episodes["dataset_to_index"][-1] == n
+    tasks = pq.read_table(root / "meta/tasks.parquet")
+    assert b"pandas" in tasks.schema.metadata and tasks.column("task").to_pylist()
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert len(stats["observation.state"]["mean"]) == 48 and np.array(stats["observation.images.head"]["mean"]).shape == (3, 1, 1)
+    # the video holds both episodes back to back and decodes with PyAV
+    with av.open(str(root / "videos/observation.images.head/chunk-000/file-000.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == n
+    k = episodes["videos/observation.images.head/from_timestamp"][1] * meta["fps"]
+    assert abs(k - len(eps[0].episode)) < 1e-6
+    # frame of episode 1 from the video matches the shard's first frame of episode 1 (lossy codec)
+    err = np.abs(frames[int(round(k))].astype(int) - eps[1].episode.rgb[0].astype(int)).mean()
+    assert err < 12
+    assert info["total_tasks"] >= 1
