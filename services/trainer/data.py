@@ -291,13 +291,18 @@ class Stream:
 
         t0 = time.perf_counter()
         items, refs = [], []
+        failures = 0
         while len(items) < self.spec.micro_batch:
             ref, raw = self.mixture.next()
             try:
                 items.append(self.spec.transform(raw, train=True, rng=self.tf_rng))
                 refs.append(ref)
+                failures = 0
             except InputError as e:
                 self.warn("input_error", str(e))
+                failures += 1
+                if failures > 1000:  # not bad luck: the data and the model config disagree
+                    raise RuntimeError(f"1000 samples in a row were refused by the transform, last: {e}") from e
         batch = self.spec.transform.collate(items)
         vlm = self.vlm.next_batch() if self.vlm is not None else None
         self.produced += 1

@@ -182,6 +182,9 @@ class Trainer:
             (self.run_dir / "config.yaml").write_text(cfg.to_yaml())
 
         self.model_cfg = mc = resolve_model_config(cfg, resume)
+        if mc.world_model.enabled and cfg.init.teacher == "random" and mc.world_model.teacher_config is None:
+            raise ConfigError(f"{mc.name}'s world model regresses DINOv3 ViT-L/16 features: set init.teacher to a "
+                              "local DINOv3 directory")
         tokenizer = resolve_tokenizer(cfg, mc, resume)
 
         # data sets: indexed once on rank 0, shared with the others

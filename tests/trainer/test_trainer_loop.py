@@ -113,3 +113,32 @@ def test_missing_paths_refused_before_training(tmp_path, shard_sets):
     cfg = base_config(tmp_path / "r", {"a": shard_sets["a"]}, **{"init.checkpoint": str(tmp_path / "none")})
     with pytest.raises(ConfigError, match="not a checkpoint directory"):
         train(cfg)
+
+
+def test_non_finite_step_is_skipped_not_fatal(shard_sets, tmp_path):
+    """A batch whose loss is NaN costs one skipped update, never the run or the weights."""
+    from services.trainer.loop import Trainer, as_config
+
+    cfg = as_config(base_config(tmp_path / "nf", {"a": shard_sets["a"]}, **{"optim.steps": 3, "log.peak_flops": 1e11}))
+    t = Trainer(cfg)
+    try:
+        orig = t.model.compute_loss
+        calls = {"n": 0}
+
+        def poisoned(batch, **kw):
+            out = orig(batch, **kw)
+            calls["n"] += 1
+            if calls["n"] == 2:
+                out.loss = out.loss * float("nan")
+            return out
+
+        t.model.compute_loss = poisoned
+        out = t.run()
+    finally:
+        t.close()
+    recs = read_metrics(tmp_path / "nf")
+    assert out.step == 3 and recs[-1]["nonfinite_steps"] == 1
+    from services.policy.model import load_checkpoint
+
+    sd = load_checkpoint(out.checkpoint, with_world_model=True).model.state_dict()
+    assert all(torch.isfinite(v).all() for v in sd.values())
