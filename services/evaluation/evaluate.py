@@ -112,7 +112,7 @@ class Evaluator:
     def __init__(self, checkpoint: Path | str, config: EvalConfig, runtime: Any | None = None):
         check_tasks(config.tasks)
         check_checkpoint(checkpoint, config.latency_steps)
-        from services.evaluation.drivers import InProcessPolicy
+        from services.teleop.policy_drivers import RuntimePolicy
         from services.teleop.stack import RobotStack
 
         if runtime is None:
@@ -125,7 +125,7 @@ class Evaluator:
         self.config = config
         self.checkpoint = Path(checkpoint)
         self._instruction = ""
-        self.driver = InProcessPolicy(runtime, latency_steps=config.latency_steps, instruction=lambda: self._instruction)
+        self.driver = RuntimePolicy(runtime, latency_steps=config.latency_steps)
         self.stack = RobotStack(image_size=config.image_size, policy=self.driver)
 
     def trial(self, task: str, seed: int) -> Trial:
@@ -149,6 +149,8 @@ class Evaluator:
             if cfg.paraphrase is not None:
                 instr, kind = cfg.paraphrase(task, instr, seed), "unseen_paraphrase"
             self._instruction = instr
+            # None: the stack hands the policy the task's own instruction at reset; else an override
+            self.driver.instruction = instr if kind != "template" else None
             self.driver.reset()
             if cfg.video_dir is not None:
                 orig = self.driver.observe
