@@ -283,7 +283,8 @@ class Stream:
         cap = max(1, spec.buffer_size // spec.streams)
         self.mixture = Mixture(self.sources, mixture_probabilities(spec.datasets), cap, _gen(spec.seed, self.g, "mix"))
         self.tf_rng = _gen(spec.seed, self.g, "transform")
-        self.vlm = spec.vlm.source(spec.seed, self.g, self.warn) if spec.vlm is not None else None
+        self.vlm = (spec.vlm.source(spec.seed, self.g, self.warn, spec.world * spec.streams)
+                    if spec.vlm is not None else None)
         self.produced = 0
 
     def produce(self) -> dict[str, Any]:

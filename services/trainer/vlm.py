@@ -209,16 +209,22 @@ class VLMSpec:
             raise ValueError(f"{p} has no records")
         return cls(str(Path(root).resolve()), n, batch_size, encoder)
 
-    def source(self, seed: int, g: int, warn: WarnOnce) -> "VLMSource":
-        return VLMSource(self, seed, g, warn)
+    def source(self, seed: int, g: int, warn: WarnOnce, total_streams: int = 1) -> "VLMSource":
+        return VLMSource(self, seed, g, warn, total_streams)
 
 
 class VLMSource:
-    """A seeded pass order over the records (a fresh permutation per epoch); resumable by (epoch, pos)."""
+    """A seeded pass order over the records (a fresh permutation per epoch); resumable by (epoch, pos).
 
-    def __init__(self, spec: VLMSpec, seed: int, g: int, warn: WarnOnce) -> None:
+    With at least as many records as global streams, stream g reads only records g, g + G, ...
+    so the streams of a run do not repeat each other's conversations within an epoch.
+    """
+
+    def __init__(self, spec: VLMSpec, seed: int, g: int, warn: WarnOnce, total_streams: int = 1) -> None:
         self.spec, self.seed, self.g, self.warn = spec, seed, g, warn
-        self.offsets = line_offsets(Path(spec.root) / "data.jsonl")
+        offsets = line_offsets(Path(spec.root) / "data.jsonl")
+        G = max(1, total_streams)
+        self.offsets = offsets[g % G :: G] if len(offsets) >= G else offsets
         self.epoch, self.pos = 0, 0
         self._perm = self._make_perm(0)
 
