@@ -49,28 +49,29 @@ def main() -> None:
     work = [(t, seeds[i:i + chunk]) for t in tasks for i in range(0, len(seeds), chunk)]
     t0 = time.perf_counter()
     rows: list[dict] = []
+    print("| task | category | success | rate | mean sim s | failed seeds |")
+    print("|---|---|---|---|---|---|", flush=True)
+    total_ok = 0
+
+    def row(t: str, rs: list[dict]) -> int:
+        ok = sum(r["success"] for r in rs)
+        fails = ", ".join(f"{r['seed']} ({r['reason']})" for r in rs if not r["success"]) or "-"
+        print(f"| `{t}` | {TASKS[t].category.value} | {ok}/{len(rs)} | {100 * ok / max(len(rs), 1):.0f} % | "
+              f"{sum(r['sim_s'] for r in rs) / max(len(rs), 1):.1f} | {fails} |", flush=True)
+        return ok
+
     if a.jobs > 1:
         with ProcessPoolExecutor(a.jobs) as ex:
             for part in ex.map(_run, work):
                 rows += part
+        for t in tasks:
+            total_ok += row(t, [r for r in rows if r["task"] == t])
     else:
-        for w in work:
-            rows += _run(w)
+        for t in tasks:
+            rs = _run((t, seeds))
+            rows += rs
+            total_ok += row(t, rs)
     wall = time.perf_counter() - t0
-    print(f"| task | category | success | rate | mean sim s | failures |")
-    print("|---|---|---|---|---|---|")
-    total_ok = 0
-    for t in tasks:
-        rs = [r for r in rows if r["task"] == t]
-        ok = sum(r["success"] for r in rs)
-        total_ok += ok
-        fails = {}
-        for r in rs:
-            if not r["success"]:
-                fails[r["reason"]] = fails.get(r["reason"], 0) + 1
-        fs = ", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "-"
-        print(f"| `{t}` | {TASKS[t].category.value} | {ok}/{len(rs)} | {100 * ok / max(len(rs), 1):.0f} % | "
-              f"{sum(r['sim_s'] for r in rs) / max(len(rs), 1):.1f} | {fs} |")
     n = len(rows)
     print(f"\n{total_ok}/{n} attempts succeeded ({100 * total_ok / max(n, 1):.1f} %); {wall:.0f} s wall, "
           f"{sum(r['sim_s'] for r in rows):.0f} s simulated, {60 * n / wall:.1f} attempts/min with {a.jobs} job(s)")

@@ -63,6 +63,17 @@ class _Replay:
         pass
 
 
+def _aggregate(recs: list[dict], batch: int, peak: float) -> dict:
+    """Totals over the steady steps (a mean of per-step rates would overweight the fast steps)."""
+    t = sum(r["step_time_s"] for r in recs)
+    flops = sum(r["tflops_per_s"] * 1e12 * r["step_time_s"] for r in recs)
+    wait = sum(r["data_wait_s"] for r in recs)
+    return {"steps": len(recs), "step_s": round(t / len(recs), 3), "samples_per_s": round(batch * len(recs) / t, 2),
+            "tokens_per_s": round(sum(r["tokens_per_s"] * r["step_time_s"] for r in recs) / t, 1),
+            "model_gflops_per_s": round(flops / t / 1e9, 2), "mfu": round(flops / t / peak, 4),
+            "data_wait_frac": round(wait / t, 4)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=8)
@@ -101,15 +112,9 @@ def main() -> None:
         t.close()
 
     recs = [json.loads(x) for x in (tmp / "compute" / "metrics.jsonl").read_text().splitlines()]
-    steady = recs[2:] or recs
-    sps = sum(r["samples_per_s"] for r in steady) / len(steady)
-    report["trainer"] = {
-        "batch": args.batch, "samples_per_s": round(sps, 2),
-        "tokens_per_s": round(sum(r["tokens_per_s"] for r in steady) / len(steady), 1),
-        "model_gflops_per_s": round(sum(r["tflops_per_s"] for r in steady) / len(steady) * 1e3, 2),
-        "mfu": round(sum(r["mfu"] for r in steady) / len(steady), 4),
-        "step_s": round(sum(r["step_time_s"] for r in steady) / len(steady), 3),
-    }
+    agg = _aggregate(recs[2:] or recs, args.batch, peak)
+    sps = agg["samples_per_s"]
+    report["trainer"] = {"batch": args.batch, **agg}
 
     # 3. the loader alone, in worker processes
     cfgd = as_config(_config(tmp / "loader", shards, args, args.workers))
@@ -131,13 +136,8 @@ def main() -> None:
 
     # 4. end to end with workers beside the trainer
     train(_config(tmp / "e2e", shards, args, args.workers))
-    recs = [json.loads(x) for x in (tmp / "e2e" / "metrics.jsonl").read_text().splitlines()][2:]
-    if recs:
-        report["end_to_end"] = {
-            "samples_per_s": round(sum(r["samples_per_s"] for r in recs) / len(recs), 2),
-            "data_wait_frac": round(sum(r["data_wait_frac"] for r in recs) / len(recs), 4),
-            "mfu": round(sum(r["mfu"] for r in recs) / len(recs), 4),
-        }
+    recs = [json.loads(x) for x in (tmp / "e2e" / "metrics.jsonl").read_text().splitlines()]
+    report["end_to_end"] = _aggregate(recs[2:] or recs, args.batch, peak)
 
     # 5. the paper configuration on the meta device
     a800, mfu_paper, gpus = 312e12, 0.445, 8

@@ -265,6 +265,20 @@ class Expert:
         R = self.wrist[side][:3, :3] if R_wrist is None else np.asarray(R_wrist)
         return make_transform(R, np.asarray(p_goal, dtype=np.float64) - R @ off[:3, 3])
 
+    def servo_object(self, side: str, name: str, p_goal: np.ndarray, R_goal: np.ndarray, seconds: float,
+                     gain: float = 0.15, every: int = 3) -> Script:
+        """Visual servoing of a held object: every few ticks, recompute from where the object sits in
+        the hand now the wrist pose that puts it at (``p_goal``, ``R_goal``), and move part way.
+        A person aligning a peg watches the peg, not their wrist; this absorbs slip and swing."""
+        n = max(1, int(round(seconds / self.dt)))
+        for k in range(n):
+            if k % every == 0:
+                off = self.held_offset(side, name)
+                R_w = R_goal @ off[:3, :3].T
+                target = make_transform(R_w, np.asarray(p_goal) - R_w @ off[:3, 3])
+                self.wrist[side] = interpolate_pose(self.wrist[side], target, gain)
+            yield
+
     # ------------------------------------------------------------------ motion primitives (generators)
     def move(self, side: str, goal: np.ndarray, *, scale: float = 1.0, duration: float | None = None,
              hand: np.ndarray | None = None, abort: Callable[[], bool] | None = None) -> Script:

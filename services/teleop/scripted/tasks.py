@@ -251,7 +251,7 @@ def push_to_target(ex: Expert) -> Script:
         p_tip = np.array([b[0] - d[0] * (reach + 0.02), b[1] - d[1] * (reach + 0.02), tip_z])
         mid = tip_offset(ex, side, OPEN, 2)  # the middle fingertip: the centre of the pushing edge
         cands = []
-        for tilt in (0.0, 0.4, -0.4):  # fingers down, leaning along or against the push
+        for tilt in (0.0, 0.4, -0.4, -0.8, 0.8):  # fingers down, leaning along or against the push (raking)
             for sgn in (1.0, -1.0):  # palm or back of the hand does the pushing
                 f = np.array([d[0] * np.sin(tilt), d[1] * np.sin(tilt), -np.cos(tilt)])
                 R = hand_frame(f, -sgn * d3)
@@ -309,41 +309,46 @@ def close_laptop(ex: Expert) -> Script:
 
     The hand is placed against the lid's outer face with the fingers pointing along it toward the
     hinge; it then rotates rigidly with the lid about the hinge axis, pulling the lid toward the
-    body past upright and laying it down, palm flat on it at the end."""
+    body past upright and laying it most of the way down (gravity closes the rest). The hand and
+    the contact point are chosen by what the arm can reach at both ends of the arc."""
     g = ex.refresh()["goal"]
     hinge = np.asarray(g["hinge_pos"], dtype=np.float64)
-    side = task_side(ex, "laptop")
-    yield from park(ex, other(side))
     Rb = ex.rot("laptop")
     ax, ay, az = Rb[:, 0], Rb[:, 1], Rb[:, 2]
     L = 0.16
     phi0 = float(g["angle"])
-    mid = tip_offset(ex, side, OPEN, 2)
+    phi_end = ex.uniform(0.25, 0.4)
 
-    def hand_at(phi: float, reach: float, gap: float) -> np.ndarray:
+    def hand_at(side: str, phi: float, reach: float, gap: float) -> np.ndarray:
+        mid = tip_offset(ex, side, OPEN, 2)
         along = -np.cos(phi) * ax + np.sin(phi) * az  # hinge -> top edge
         normal = np.sin(phi) * ax + np.cos(phi) * az  # the lid's outer face
         R = hand_frame(-along, normal)  # fingers toward the hinge, palm on the outer face
         tip = hinge + along * reach + normal * (0.0095 + gap)
         return make_transform(R, tip - R @ mid)
 
-    start = ex.most_reachable(side, [hand_at(phi0, r, 0.01) for r in (0.5 * L, 0.35 * L, 0.65 * L)])
-    reach = None
-    for r in (0.5 * L, 0.35 * L, 0.65 * L):
-        if np.allclose(hand_at(phi0, r, 0.01), start):
-            reach = r
-    assert reach is not None
+    best = None
+    for side in ("left", "right"):
+        for reach in (0.5 * L, 0.35 * L, 0.65 * L):
+            e = ex.reach_error(side, hand_at(side, phi0, reach, 0.01)) + ex.reach_error(side, hand_at(side, phi_end, reach, 0.0))
+            if best is None or e < best[0]:
+                best = (e, side, reach)
+    assert best is not None
+    _, side, reach = best
+    yield from park(ex, other(side))
+    start = hand_at(side, phi0, reach, 0.012)
     high = start.copy()
     high[2, 3] += 0.12
     high[:3, 3] += (np.sin(phi0) * ax + np.cos(phi0) * az) * 0.03
     yield from ex.move(side, high, hand=OPEN)
     yield from ex.hesitate()
-    yield from ex.move(side, hand_at(phi0, reach, 0.012), scale=0.5)
-    for phi in np.linspace(phi0, 0.0, 18):
-        yield from ex.move(side, hand_at(float(phi), reach, -0.003), duration=0.16)
-    yield from ex.wait(0.4)
+    yield from ex.move(side, start, scale=0.5)
+    for phi in np.linspace(phi0, phi_end, 16):
+        yield from ex.move(side, hand_at(side, float(phi), reach, -0.003), duration=0.16)
+    yield from ex.wait(0.2)
     yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
-    yield from hold(ex, 1.0)
+    yield from ex.until(lambda: float(ex.refresh()["goal"]["angle"]) < 0.1, 1.5)
+    yield from hold(ex, 0.5)
 
 
 def open_drawer(ex: Expert) -> Script:
@@ -694,17 +699,19 @@ def insert_peg(ex: Expert) -> Script:
                 if e < err:
                     best, err = cand, e
         R_w = best @ R_off.T
-        top = hole + [0.0, 0.0, ph + 0.02]
+        top = hole + [0.0, 0.0, ph + 0.025]
         slipped = ex.dropped(side, "peg")
         if not (yield from ex.move(side, ex.wrist_for_object(side, "peg", top + [0.0, 0.0, 0.04], R_w), scale=0.6,
                                    abort=slipped)):
             continue
-        yield from ex.move(side, ex.wrist_for_object(side, "peg", top, R_w), scale=0.4)
-        yield from ex.wait(0.2)
-        bottom = hole.copy()
-        bottom[2] = hole[2] - float(g["depth"]) + ph + 0.008
-        yield from ex.move(side, ex.wrist_for_object(side, "peg", bottom, R_w), scale=0.25)
-        yield from ex.wait(0.2)
+        # square the peg up over the hole while watching it, then lower it in, still servoing
+        yield from ex.servo_object(side, "peg", top, best, 1.2)
+        # only the tip goes in under control (the curled fingertips must stay above the holder's
+        # walls); released there, the peg slides down the 4 mm-clearance hole on its own
+        depth_goal = hole[2] - 0.032 + ph
+        for z in np.linspace(top[2], depth_goal, 8):
+            yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], z]), best, 0.25, gain=0.3)
+        yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], depth_goal]), best, 0.4, gain=0.3)
         q = ex.hand[side].copy()
         q[2:] = 0.0
         yield from ex.hand_to(side, q, 0.4)

@@ -1,0 +1,180 @@
+"""Control-path benchmark (issue 4): IK step time against the 10 ms period, deadline misses at
+100 Hz with the simulator and cameras running, and demonstrations per minute.
+
+    python benchmarks/control.py [--ticks 10000] [--episodes 6] [--skip-realtime]
+
+1. Step times, in process: the controller tick (mink IK for both arms + hand solver on its 80 Hz
+   schedule) and the whole control tick (operator -> arbiter -> controller) over scripted episodes;
+   p50/p99 and their ratio to the 10 ms period.
+2. Real time: the control loop paced at 100 Hz on a monotonic clock (operator, arbiter, controller,
+   physics of its own simulator), while a second process renders both cameras (RGB + depth) of the
+   same scene at 30 Hz in real time, as the simulator service does. A deadline miss is a tick whose
+   work ends after its 10 ms slot. Reported per 10,000 ticks (target < 10).
+3. Demonstrations per minute, in process: with recording (both cameras at 30 Hz, shards written)
+   and without (success benchmark mode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+TASKS = ("pick_up_object", "press_button", "stack_cubes", "lift_box", "open_drawer", "close_laptop")
+
+
+def _pct(x: list[float]) -> tuple[float, float]:
+    a = np.asarray(x) * 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def step_times(episodes: int) -> dict:
+    from services.teleop.stack import RobotStack
+
+    st = RobotStack(image_size=None)
+    ctrl_t: list[float] = []
+    ctrl = st.controller
+    orig = ctrl.tick
+
+    def timed(now: float):
+        t0 = time.perf_counter()
+        out = orig(now)
+        ctrl_t.append(time.perf_counter() - t0)
+        return out
+
+    ctrl.tick = timed  # type: ignore[method-assign]
+    tick_t: list[float] = []
+    last = [time.perf_counter()]
+
+    def on_tick(_s, _o):
+        now = time.perf_counter()
+        tick_t.append(now - last[0])
+        last[0] = now
+
+    for k in range(episodes):
+        last[0] = time.perf_counter()
+        st.run_episode(TASKS[k % len(TASKS)], k, on_tick=on_tick)
+    return {"controller": _pct(ctrl_t), "full_tick": _pct(tick_t[1:]), "n": len(ctrl_t)}
+
+
+def _camera_load(task: str, seed: int, stop: mp.Event, fps: float = 30.0) -> None:
+    from services.simulator.core import Simulator
+
+    sim = Simulator(image_size=(320, 240))
+    sim.reset(task, seed)
+    nxt = time.monotonic()
+    while not stop.is_set():
+        sim.step()
+        sim.render()  # head and chest, RGB + depth
+        nxt += 1.0 / fps
+        time.sleep(max(0.0, nxt - time.monotonic()))
+
+
+def realtime(ticks: int) -> dict:
+    """The control loop at 100 Hz in real time beside a rendering simulator process."""
+    from services.teleop.scripted.operator import ScriptedOperator
+    from services.teleop.stack import CONTROL_DT, RobotStack
+
+    stop = mp.Event()
+    cam = mp.Process(target=_camera_load, args=("stack_cubes", 0, stop), daemon=True)
+    cam.start()
+    time.sleep(2.0)
+    st = RobotStack(image_size=None)
+    misses = late_starts = done = 0
+    work: list[float] = []
+    seed = 0
+    try:
+        while done < ticks:
+            task = TASKS[seed % len(TASKS)]
+            st.reset(task, seed)
+            op = ScriptedOperator(st.sim, seed)
+            st.arbiter.on_engage = op.on_engage
+            st.arbiter.start("teleop", 0.0, st.robot_view())
+            op.begin(True)
+            slot = time.monotonic()
+            limit = st.sim.task_state().time_limit
+            while done < ticks and st.sim.time < limit - 1e-6:
+                t0 = time.monotonic()
+                if t0 > slot + CONTROL_DT:
+                    late_starts += 1
+                t = st.sim.time
+                view = st.robot_view()
+                sig = op.step(t, {s: view.wrist(s) for s in ("left", "right")}, view.hand_q)
+                st._feed(sig, int(t * 1e9))
+                out = st.arbiter.tick(t, view)
+                for s, T in out.wrist.items():
+                    st.controller.set_wrist_target(s, T, t)
+                for s, h in out.hand.items():
+                    if h.joints is not None:
+                        st.controller.set_hand_joints(s, h.joints, t)
+                cmd = st.controller.tick(t)
+                res = st.sim.step(cmd)
+                t1 = time.monotonic()
+                work.append(t1 - t0)
+                done += 1
+                if t1 > slot + CONTROL_DT:
+                    misses += 1
+                slot += CONTROL_DT
+                if slot < t1 - 0.1:  # resynchronise after a long stall instead of bursting
+                    slot = t1
+                time.sleep(max(0.0, slot - time.monotonic()))
+                if res.success or (op.finished and t > 1.0):
+                    break
+            seed += 1
+    finally:
+        stop.set()
+        cam.join(5)
+    p50, p99 = _pct(work)
+    return {"ticks": done, "misses": misses, "late_starts": late_starts, "per_10k": 1e4 * misses / max(done, 1),
+            "work_p50_ms": p50, "work_p99_ms": p99}
+
+
+def demos_per_minute(episodes: int) -> dict:
+    from services.teleop.collect import collect
+
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        for label, rec in (("recorded (2 cameras, 320x240)", True), ("not recorded", False)):
+            tasks = list(TASKS[: max(1, episodes // 2)])
+            s = collect(tasks, 2, out_dir=d if rec else None, record=rec)
+            n = len(s.results)
+            sim_s = sum(r.sim_time for r in s.results)
+            out[label] = {"episodes": n, "success": sum(r.success for r in s.results), "wall_s": s.wall_s,
+                          "per_min": 60 * n / s.wall_s, "real_time_factor": sim_s / s.wall_s}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ticks", type=int, default=10_000)
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--skip-realtime", action="store_true")
+    a = ap.parse_args()
+    print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+    s = step_times(a.episodes)
+    c50, c99 = s["controller"]
+    f50, f99 = s["full_tick"]
+    print(f"controller tick (IK both arms + hands @80 Hz): p50 {c50:.2f} ms, p99 {c99:.2f} ms over {s['n']} ticks "
+          f"= {c50 / 10:.1%} / {c99 / 10:.1%} of the 10 ms period")
+    print(f"whole in-process tick (operator, arbiter, controller, physics): p50 {f50:.2f} ms, p99 {f99:.2f} ms")
+    if not a.skip_realtime:
+        r = realtime(a.ticks)
+        print(f"real time at 100 Hz with a 30 Hz two-camera renderer running: {r['misses']} deadline misses in "
+              f"{r['ticks']} ticks = {r['per_10k']:.1f} per 10,000 (target < 10); late starts {r['late_starts']}; "
+              f"tick work p50 {r['work_p50_ms']:.2f} ms, p99 {r['work_p99_ms']:.2f} ms")
+    for label, d in demos_per_minute(a.episodes).items():
+        print(f"demonstrations/min, {label}: {d['per_min']:.1f} ({d['episodes']} episodes, {d['success']} ok, "
+              f"{d['real_time_factor']:.1f}x real time)")
+
+
+if __name__ == "__main__":
+    main()
