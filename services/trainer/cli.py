@@ -93,13 +93,11 @@ def _run(recipe: str | None, config: Path | None, ov: dict[str, Any]) -> None:
     try:
         cfg = load_config(config, recipe=recipe, overrides=ov)
         result = train(cfg)
-    except ConfigError as e:
+    except ConfigError as e:  # bad keys, values or paths; no usable data
         typer.echo(f"refused: {e}", err=True)
         raise typer.Exit(2)
-    except ValueError as e:  # e.g. no dataset with usable frames
-        typer.echo(f"refused: {e}", err=True)
-        raise typer.Exit(2)
-    typer.echo(f"done: step {result.step}, policy checkpoint {result.checkpoint}")
+    state = "stopped by signal" if result.interrupted else "done"
+    typer.echo(f"{state}: step {result.step}, policy checkpoint {result.checkpoint}")
 
 
 def _base_datasets(config: Path | None) -> list[dict[str, Any]] | None:
@@ -157,7 +155,7 @@ def inspect(config: ConfigOpt = None, shards: ShardsOpt = [], weight: WeightOpt 
         paths = validate_paths(cfg)
         warn = WarnOnce()
         specs = build_datasets(cfg.data.datasets, paths, cfg.data.index_cache or tempfile.mkdtemp(), warn)
-    except (ConfigError, ValueError) as e:
+    except ConfigError as e:
         typer.echo(f"refused: {e}", err=True)
         raise typer.Exit(2)
     typer.echo(json.dumps({"datasets": mixture_table(specs), "skipped": dict(warn.counts)}, indent=1))
@@ -198,7 +196,7 @@ def norm_stats(out: Annotated[Path, typer.Option(help="norm_stats.json to write"
     try:
         cfg = load_config(config, overrides=ov)
         specs = build_datasets(cfg.data.datasets, validate_paths(cfg), cfg.data.index_cache or tempfile.mkdtemp())
-    except (ConfigError, ValueError) as e:
+    except ConfigError as e:
         typer.echo(f"refused: {e}", err=True)
         raise typer.Exit(2)
     st = compute_from_datasets(specs, resolve_model_config(cfg, None), samples, cfg.seed)

@@ -163,7 +163,7 @@ class DatasetStream:
         _set_rng(self.rng, st["rng"])
         self.epoch, self.pos, self.episode = int(st["epoch"]), int(st["pos"]), int(st["episode"])
         self._loaded_in_pass = int(st["loaded_in_pass"])
-        self.window = [(tuple(r), cache.sample(tuple(r))) for r in st["window"]]  # type: ignore[misc]
+        self.window = cache.samples(st["window"])
 
 
 class EpisodeCache:
@@ -180,6 +180,17 @@ class EpisodeCache:
             sh = spec.shards[sid]
             self._eps[(d, sid, e)] = load_episode(sh.path, sh.episodes[e], self.asm.cameras, spec.segments)
         return self.asm.assemble(self._eps[(d, sid, e)], *ref[3:])
+
+    def samples(self, refs: list[list[int]]) -> list[tuple[Ref, dict[str, Any]]]:
+        """Rebuild saved references; one whose episode no longer reads is dropped (and counted)."""
+        out = []
+        for r in refs:
+            ref = tuple(int(x) for x in r)
+            try:
+                out.append((ref, self.sample(ref)))  # type: ignore[arg-type]
+            except (SampleError, IndexError) as e:
+                self.warn("resume_ref_lost", f"{ref}: {e}")
+        return out
 
     def clear(self) -> None:
         self._eps.clear()
@@ -234,7 +245,7 @@ class Mixture:
     def load_state_dict(self, st: dict[str, Any], cache: EpisodeCache) -> None:
         _set_rng(self.rng, st["rng"])
         self.probs = np.asarray(st.get("probs", self.probs), np.float64)
-        self.buffer = [(tuple(r), cache.sample(tuple(r))) for r in st["buffer"]]  # type: ignore[misc]
+        self.buffer = cache.samples(st["buffer"])
         self.drawn = Counter({int(k): int(v) for k, v in st["drawn"].items()})
 
 
@@ -367,6 +378,12 @@ class StreamIterable(torch.utils.data.IterableDataset):
         if S % nw:
             raise ValueError(f"{S} streams cannot be split over {nw} workers")
         if info is not None:
+            import signal
+
+            # A SIGTERM/SIGINT to the process group is the trainer's to handle (it checkpoints and
+            # stops); workers end when the trainer closes the loader or dies.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
             _exit_with(self.trainer_pid)
             torch.set_num_threads(1)
             try:
@@ -500,7 +517,9 @@ def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache
             continue
         specs.append(spec)
     if not specs:
-        raise ValueError("no dataset has usable frames: nothing to train on (see the warnings above)")
+        from services.trainer.config import ConfigError
+
+        raise ConfigError("no dataset has usable frames: nothing to train on (see the warnings above)")
     return specs
 
 

@@ -38,6 +38,7 @@ class TrainResult:
     checkpoint: Path  # the final policy checkpoint (save_checkpoint layout)
     step: int
     metrics: dict[str, Any] = field(default_factory=dict)
+    interrupted: bool = False  # stopped early by SIGTERM/SIGINT (after writing a checkpoint)
 
 
 def micro_seed(seed: int, step: int, micro: int) -> int:
@@ -148,6 +149,7 @@ class Trainer:
         _setup_logging(self.info.is_main)
         self.run_dir = Path(cfg.run_dir)
         self._closed = False
+        self._stop = False
         self.feed = None
         self.sink = None
         try:
@@ -300,12 +302,41 @@ class Trainer:
     def _trainable(self) -> list[torch.nn.Parameter]:
         return [p for p in self.model.parameters() if p.requires_grad and p.grad is not None]
 
+    def _stop_requested(self) -> bool:
+        """Whether any rank got SIGTERM/SIGINT (agreed on by all ranks, so they stop at the same step)."""
+        flag = torch.tensor([1.0 if self._stop else 0.0], device=self.device if self.info.distributed else "cpu")
+        if self.info.distributed:
+            import torch.distributed as dist
+
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item() > 0)
+
+    def _install_signals(self) -> dict[int, Any]:
+        import signal
+        import threading
+
+        self._stop = False
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def handler(signum, _frame) -> None:
+            if self._stop:  # a second signal: stop now
+                raise KeyboardInterrupt
+            self._stop = True
+            log.warning("signal %d: finishing this step, writing a checkpoint, then stopping", signum)
+
+        return {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+
     def run(self) -> TrainResult:
+        import signal
+
         from services.trainer.parallel import all_reduce_mean
 
         cfg, info, o = self.cfg, self.info, self.cfg.optim
         model, opt = self.model, self.optimizer
         model.train()
+        previous_handlers = self._install_signals()
+        interrupted = False
         gen = torch.Generator(device=self.device)
         gc_interval = cfg.parallel.gc_interval
         gc_was_enabled = gc.isenabled()
@@ -371,9 +402,16 @@ class Trainer:
                               "flops_total": 0.0, "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0,
                               "digests": []}
                 self.sink.advance()
-                if self.step % cfg.checkpoint.every == 0 or self.step == o.steps:
+                stop = self._stop_requested()
+                if self.step % cfg.checkpoint.every == 0 or self.step == o.steps or stop:
                     last_ckpt = self.save()
+                if stop:
+                    interrupted = True
+                    log.warning("stopped at step %d of %d; the run resumes from %s", self.step, o.steps, last_ckpt)
+                    break
         finally:
+            for sig, h in previous_handlers.items():
+                signal.signal(sig, h)
             if gc_interval:
                 gc.unfreeze()
                 if gc_was_enabled:
@@ -381,9 +419,9 @@ class Trainer:
         if last_ckpt is None and self.resume_dir is not None and self.step >= o.steps:
             last_ckpt = self.resume_dir  # the run was already complete: nothing new to write
         final = (last_ckpt or self.save()) / "policy"
-        if info.is_main:
+        if info.is_main and not interrupted:
             (self.run_dir / "final").write_text(str(final))
-        return TrainResult(self.run_dir, final, self.step, last)
+        return TrainResult(self.run_dir, final, self.step, last, interrupted)
 
     def _log(self, w: dict[str, Any], lrs: dict[str, float], gnorm: float, frozen: bool, reduce) -> dict[str, Any]:
         info = self.info

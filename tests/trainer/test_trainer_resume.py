@@ -72,3 +72,28 @@ def test_resume_after_sigkill_is_bit_for_bit(tmp_path, shard_sets, vlm_dir):
         assert got[step]["digests"] == ref[step]["digests"], step  # the same next batches
         assert got[step]["loss"] == ref[step]["loss"], step  # bit for bit
         assert got[step]["grad_norm"] == ref[step]["grad_norm"], step
+
+
+def test_sigterm_writes_a_checkpoint_and_stops(tmp_path, shard_sets, vlm_dir):
+    """A preempted job (SIGTERM to the process group, as schedulers send it) stops cleanly, resumable."""
+    import os
+
+    cfg = _config(tmp_path, "t", shard_sets, vlm_dir)
+    raw = yaml.safe_load(cfg.read_text())
+    raw["optim"]["steps"], raw["checkpoint"]["every"] = 200, 1000
+    cfg.write_text(yaml.safe_dump(raw))
+    p = subprocess.Popen(_cmd(cfg), cwd=REPO, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True, start_new_session=True)
+    deadline = time.monotonic() + 180
+    while not read_metrics(tmp_path / "t") and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    os.killpg(p.pid, signal.SIGTERM)  # the trainer and its loader workers, like a scheduler would
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 0, out[-3000:]
+    assert "stopped by signal" in out
+    from services.trainer.checkpoint import latest_checkpoint
+
+    ck = latest_checkpoint(tmp_path / "t")
+    steps = [r["step"] for r in read_metrics(tmp_path / "t")]
+    assert ck is not None and int(ck.name.split("_")[1]) == steps[-1] < 200
+    assert not (tmp_path / "t" / "final").exists()
