@@ -124,6 +124,7 @@ class ArbiterConfig:
     schedule: RtcSchedule = field(default_factory=RtcSchedule)
     action_hz: float = CONTROL_HZ  #: the policy's action rate (30 Hz)
     max_chunk_latency_steps: int = 24  #: a chunk answering a request older than this is stale
+    max_observation_age_s: float = 1.0  #: a chunk computed from camera frames older than this is stale
     guard: GuardConfig = field(default_factory=GuardConfig)
     glove: GloveCalibration = field(default_factory=GloveCalibration)
 
@@ -152,6 +153,9 @@ class Arbiter:
         self._events: list[tuple[str, int]] = []
         self._mode_changed = False
         self.on_engage: Callable[[dict[str, np.ndarray], dict[str, np.ndarray]], None] | None = None
+        #: the clock chunks' observation stamps are compared with (wall time on the bus; the stack sets
+        #: simulated time); None disables the age check
+        self.clock_ns: Callable[[], int] | None = None
         self.intervention_steps: list[tuple[int, int]] = []
 
     # ------------------------------------------------------------------ operator input
@@ -188,9 +192,16 @@ class Arbiter:
         return self.on_pedal(msg.pressed, t)
 
     # ------------------------------------------------------------------ policy input
-    def on_chunk(self, chunk: ActionChunk | tuple[int, np.ndarray], t: float) -> bool:
-        """Merge a chunk (validated message, or (start_step, absolute (h, 48)) from in-process)."""
+    def on_chunk(self, chunk: ActionChunk | tuple[int, np.ndarray], t: float, now_ns: int | None = None) -> bool:
+        """Merge a chunk (validated message, or (start_step, absolute (h, 48)) from in-process).
+
+        ``now_ns`` (the clock the frames are stamped with) enables the observation-age check: a
+        chunk whose ``obs_stamp_ns`` is older than ``max_observation_age_s`` is refused."""
         if isinstance(chunk, ActionChunk):
+            if now_ns is not None and chunk.obs_stamp_ns and \
+                    now_ns - chunk.obs_stamp_ns > self.config.max_observation_age_s * 1e9:
+                self.rejects["chunk_stale_timestamp"] += 1
+                return False
             start = chunk.start_step
             try:
                 from services.policy.client import chunk_to_absolute
@@ -296,7 +307,7 @@ class Arbiter:
                     out.hand[s] = HandCommand(joints=self.mapper.hand(s, self._glove_q[s]))
         elif self.mode == Mode.POLICY:
             for chunk in self.policy.poll(t) if self.policy is not None else []:
-                self.on_chunk(chunk, t)
+                self.on_chunk(chunk, t, self.clock_ns() if self.clock_ns is not None else None)
             if step > self._action_step:
                 for k in range(self._action_step + 1, step + 1):  # normally exactly one new step
                     target, req = self.executor.tick(k)

@@ -69,6 +69,7 @@ class ArbiterService(Service):
         super().__init__(node, **options)
         self.cal = HandEyeCalibration.factory()
         self.core = Arbiter(policy=None)
+        self.core.clock_ns = time.time_ns  # frames and chunks are stamped with the wall clock on the bus
         self.want_policy = bool(policy)
         self.period = 1.0 / float(rate_hz)
         self.ik = ArmIK(IKConfig(collision_avoidance=False))  # forward kinematics only

@@ -86,6 +86,7 @@ class RobotStack:
         self.sim = Simulator(image_size=image_size, cameras=cameras, depth=depth, control_dt=CONTROL_DT)
         self.controller = Controller(HandEyeCalibration.factory(), controller)
         self.arbiter = Arbiter(arbiter, policy)
+        self.arbiter.clock_ns = lambda: int(round(self.sim.time * 1e9))  # in-process frames carry simulated time
         self.T_c_w = np.eye(4)
         self.seq = 0
 

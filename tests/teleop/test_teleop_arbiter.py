@@ -139,6 +139,11 @@ def test_bad_and_stale_chunks_are_rejected_and_execution_continues():
     for k in range(30, 90):
         out = arb.tick(k * 0.01, v)
     assert arb.executor.stats.chunks > before and np.all(np.isfinite(out.wrist["left"]))
+    # a chunk computed from frames 2 s old is refused by its observation stamp
+    old = ActionChunk(chunk_id=3, start_step=arb.executor._next_request or 0, delay=4, actions=rel,
+                      reference_state=ref.astype(np.float32), prefix=rel[:4], obs_stamp_ns=1_000_000_000)
+    assert not arb.on_chunk(old, 0.9, now_ns=3_000_000_000)
+    assert arb.rejects["chunk_stale_timestamp"] == 1
     with pytest.raises(ValueError):  # a wrong-shaped chunk cannot even be a message
         ActionChunk(chunk_id=2, start_step=8, delay=4, actions=rel[:20], reference_state=ref.astype(np.float32),
                     prefix=rel[:4])
