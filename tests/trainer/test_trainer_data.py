@@ -213,3 +213,24 @@ def test_round_robin_is_the_same_in_process_and_in_workers(specs, tiny_cfg):
         head.next()
     resumed = DataFeed(sp, num_workers=0, state=copy.deepcopy(head.state_dict()))
     assert [resumed.next()["digest"] for _ in range(3)] == [x["digest"] for x in seq[3:]]
+
+
+def test_unreadable_episodes_at_read_time_are_skipped(specs, tmp_path, tiny_cfg):
+    """A shard that indexes fine but whose video does not decode: its dataset drops out, the run goes on."""
+    from services.curation.episode_format import ShardWriter, episode_to_sample
+    from services.trainer.config import DatasetConfig
+    from services.trainer.synthetic import synthetic_episode
+
+    members = episode_to_sample(synthetic_episode("badvid", 40, seed=3))
+    members["rgb.mp4"] = b"\x00" * 1000
+    p = str(tmp_path / "badvid.tar")
+    with ShardWriter(p) as w:
+        w.write_sample("badvid", members)
+    good = specs[1].shards[0].path
+    ds = build_datasets([DatasetConfig("good", [good]), DatasetConfig("bad", [p])], {"good": [good], "bad": [p]}, None)
+    assert len(ds) == 2  # structurally fine: found only when read
+    s = Stream(_spec(ds, tiny_cfg, streams=1), 0)
+    for _ in range(8):
+        s.produce()
+    assert s.warn.counts["bad_video"] >= 1
+    assert s.mixture.probs[1] == 0.0  # the unreadable dataset left the mixture
