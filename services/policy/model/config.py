@@ -298,7 +298,7 @@ def _egosteer_tiny() -> EgoSteerConfig:
             image_height=64,
             image_width=64,
             history_frames=4,
-            max_instruction_tokens=48,
+            max_instruction_tokens=96,  # the longest simulator instruction is 73 tokens
         ),
         backbone=BackboneConfig(
             vocab_size=TINY_VOCAB_SIZE,

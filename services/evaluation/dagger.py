@@ -1,0 +1,120 @@
+"""One DAgger round in simulation (paper section 4): the policy drives, the scripted operator
+watches, presses the pedal when the attempt is failing, corrects through the relative motion
+mapping and hands back. Only the intervention segments become training data.
+
+Each intervention segment of a recorded attempt is cropped into an episode of its own in the
+unified format (same fields as any robot or human episode), so ``egosteer train dagger`` trains on
+them like on any other shard, with no special loss masking.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.episode import Episode, ShardWriter, make_key
+
+
+def segments(flags: np.ndarray, min_len: int = 8) -> list[tuple[int, int]]:
+    """[start, end) runs of True in ``flags`` at least ``min_len`` frames long."""
+    f = np.asarray(flags, bool)
+    out, start = [], None
+    for i, v in enumerate(np.append(f, False)):
+        if v and start is None:
+            start = i
+        elif not v and start is not None:
+            if i - start >= min_len:
+                out.append((start, i))
+            start = None
+    return out
+
+
+def crop(ep: Episode, start: int, end: int, suffix: str) -> Episode:
+    """Frames [start, end) of an episode, as an episode of its own."""
+    sl = slice(start, end)
+    K = ep.K if ep.K.ndim == 2 else ep.K[sl]
+    return dataclasses.replace(
+        ep, key=make_key(ep.key, suffix), K=K, T_c_w=ep.T_c_w[sl], state=ep.state[sl], action=ep.action[sl],
+        hand_valid=ep.hand_valid[sl], timestamps_ns=ep.timestamps_ns[sl] - ep.timestamps_ns[start],
+        rgb=None if ep.rgb is None else ep.rgb[sl], rgb_mp4=None, depth=None if ep.depth is None else ep.depth[sl],
+        source={**ep.source, "dagger_segment": [int(start), int(end)]},
+    )
+
+
+@dataclass
+class DaggerSummary:
+    attempts: int = 0
+    successes: int = 0
+    interventions: int = 0
+    handovers_ok: int = 0  # interventions after which the attempt went on to succeed
+    segments: int = 0
+    segment_frames: int = 0
+    policy_frames: int = 0  # recorded frames the policy drove: never written
+    shards: list[str] = field(default_factory=list)
+    per_task: dict[str, dict[str, int]] = field(default_factory=dict)
+
+    @property
+    def handover_success_rate(self) -> float:
+        return self.handovers_ok / self.interventions if self.interventions else float("nan")
+
+
+def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_dir: Path | str, *, seed0: int = 20_000,
+                 plan: Any | None = None, latency_steps: int = 4, image_size: tuple[int, int] = (160, 120),
+                 min_segment: int = 8, on_attempt: Any | None = None) -> DaggerSummary:
+    """Run ``episodes`` policy attempts per task with a watching operator; write intervention segments."""
+    import torch
+
+    from services.evaluation.evaluate import check_checkpoint, check_tasks
+    from services.policy.runtime import PolicyRuntime
+    from services.teleop.policy_drivers import RuntimePolicy
+    from services.teleop.recorder import EpisodeRecorder
+    from services.teleop.scripted.operator import InterventionPlan
+    from services.teleop.stack import RobotStack
+
+    check_tasks(tasks)
+    check_checkpoint(checkpoint, latency_steps)
+    torch.set_num_threads(1)
+    plan = plan or InterventionPlan(on_stall=True, stall_s=2.0, handback_after=None, max_interventions=1)
+    driver = RuntimePolicy(PolicyRuntime(checkpoint, device="cpu", max_frame_age_s=1.0), latency_steps=latency_steps)
+    stack = RobotStack(image_size=image_size, policy=driver)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = DaggerSummary()
+    shard = out / "dagger-000000.tar"
+    with ShardWriter(str(shard)) as writer:
+        for task in tasks:
+            pt = summary.per_task.setdefault(task, {"attempts": 0, "successes": 0, "interventions": 0, "segments": 0})
+            for seed in range(seed0, seed0 + episodes):
+                rec = EpisodeRecorder(cameras=("head",), depth=False, keep_failures=True)
+                res = stack.run_episode(task, seed, driver="policy", plan=plan, recorder=rec)
+                summary.attempts += 1
+                pt["attempts"] += 1
+                summary.successes += res.success
+                pt["successes"] += res.success
+                n_int = len(res.interventions)
+                summary.interventions += n_int
+                pt["interventions"] += n_int
+                if n_int and res.success:
+                    summary.handovers_ok += n_int
+                rep = res.episode
+                if rep is None:
+                    continue
+                flags = np.asarray(rep.intervention, bool)
+                summary.policy_frames += int((~flags).sum())
+                for k, (a, b) in enumerate(segments(flags, min_segment)):
+                    seg = crop(rep.episode, a, b, f"i{k}")
+                    writer.write(seg)
+                    summary.segments += 1
+                    pt["segments"] += 1
+                    summary.segment_frames += b - a
+                res.episode = None
+                if on_attempt is not None:
+                    on_attempt(res)
+    summary.shards = [str(shard)] if summary.segments else []
+    if not summary.segments:
+        shard.unlink(missing_ok=True)
+    return summary
