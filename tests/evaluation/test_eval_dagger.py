@@ -1,0 +1,43 @@
+"""A DAgger round records only the intervention segments."""
+
+import numpy as np
+import pytest
+
+from services.evaluation.dagger import crop, dagger_round, segments
+
+
+def test_segments_and_crop():
+    flags = np.array([0, 1, 1, 1, 0, 0, 1, 1, 1, 1, 1, 0, 1], bool)
+    assert segments(flags, min_len=3) == [(1, 4), (6, 11)]
+    assert segments(flags, min_len=1) == [(1, 4), (6, 11), (12, 13)]
+    from shared.episode import Episode
+
+    T = 13
+    ep = Episode(key="ep", K=np.eye(3), T_c_w=np.tile(np.eye(4), (T, 1, 1)), state=np.arange(T * 48, dtype=np.float32).reshape(T, 48),
+                 action=np.zeros((T, 48), np.float32), hand_valid=np.ones((T, 2), bool),
+                 timestamps_ns=np.arange(T, dtype=np.int64) * 33_333_333, fps=30.0)
+    seg = crop(ep, 6, 11, "i1")
+    seg.validate()
+    assert len(seg) == 5 and np.array_equal(seg.state, ep.state[6:11]) and seg.timestamps_ns[0] == 0
+    assert "." not in seg.key and seg.source["dagger_segment"] == [6, 11]
+
+
+@pytest.mark.slow
+def test_round_writes_only_intervention_frames(tmp_path):
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+    from services.teleop.scripted.operator import InterventionPlan
+    from shared.episode import read_shard
+
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    ck = save_checkpoint(tmp_path / "ck", build_model(cfg, seed=0), default_transform(cfg))
+    attempts = []
+    s = dagger_round(ck, ["pick_up_object"], 1, tmp_path / "dagger", seed0=20_000,
+                     plan=InterventionPlan(on_stall=True, stall_s=1.5, max_interventions=1), on_attempt=attempts.append)
+    assert s.attempts == 1 and s.interventions >= 1, "an untrained policy stalls, so the operator takes over"
+    eps = list(read_shard(s.shards[0]))
+    assert len(eps) == s.segments >= 1
+    assert sum(len(e) for e in eps) == s.segment_frames
+    assert s.policy_frames > 0, "the policy-driven frames exist but were not written"
+    start, end = eps[0].source["dagger_segment"]
+    assert end - start == len(eps[0])
