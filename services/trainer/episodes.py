@@ -8,9 +8,10 @@ for the mixture weights) and, as a side effect, finds corrupt shards before trai
 
 Episode members are those of :mod:`services.curation.episode_format` (imported through its public
 names). Cameras: ``rgb.mp4`` / ``intrinsics[_t].npy`` / ``t_c_w.npy`` are the head camera; another
-camera ``cam`` of the model config (the robot's chest camera) is read from ``rgb_<cam>.mp4``,
-``intrinsics_<cam>.npy`` (or ``intrinsics_t_<cam>.npy``) and, for its world-model target,
-``t_c_w_<cam>.npy``. DAgger data marks correction frames in ``intervention.npy`` ((T,) bool).
+camera ``cam`` of the model config (the robot's chest camera) is read from the recorder's members
+``<cam>_rgb.mp4``, ``<cam>_intrinsics.npy`` (or ``<cam>_intrinsics_t.npy``) and, for its world-model
+target, ``<cam>_t_c_w.npy`` (services/teleop/recorder.py). DAgger data marks correction frames in
+``intervention.npy`` ((T,) bool), as the recorder does.
 
 A raw training sample at time t (the dict :class:`EgoSteerTransform` consumes):
 ``images`` history frames :func:`history_indices` (k at 1 FPS, clamped at the start),
@@ -264,14 +265,14 @@ def load_episode(path: str, entry: EpisodeEntry, cameras: tuple[str, ...], segme
     for cam in cameras:
         if cam == HEAD:
             continue
-        kname = f"intrinsics_{cam}.npy" if f"intrinsics_{cam}.npy" in members else f"intrinsics_t_{cam}.npy"
-        if f"rgb_{cam}.mp4" in members and kname in members:
+        kname = f"{cam}_intrinsics.npy" if f"{cam}_intrinsics.npy" in members else f"{cam}_intrinsics_t.npy"
+        if f"{cam}_rgb.mp4" in members and kname in members:
             K[cam] = _load_npy(members[kname]).astype(np.float64)
-            if f"t_c_w_{cam}.npy" in members:
-                Tcw[cam] = _load_npy(members[f"t_c_w_{cam}.npy"]).astype(np.float64)
+            if f"{cam}_t_c_w.npy" in members:
+                Tcw[cam] = _load_npy(members[f"{cam}_t_c_w.npy"]).astype(np.float64)
     if decode:
         for cam in list(K):
-            name = "rgb.mp4" if cam == HEAD else f"rgb_{cam}.mp4"
+            name = "rgb.mp4" if cam == HEAD else f"{cam}_rgb.mp4"
             try:
                 fr = decode_mp4(members[name])
             except Exception as e:  # noqa: BLE001 - PyAV raises its own error types on bad streams

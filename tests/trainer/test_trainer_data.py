@@ -234,3 +234,39 @@ def test_unreadable_episodes_at_read_time_are_skipped(specs, tmp_path, tiny_cfg)
         s.produce()
     assert s.warn.counts["bad_video"] >= 1
     assert s.mixture.probs[1] == 0.0  # the unreadable dataset left the mixture
+
+
+def test_robot_episodes_from_the_recorder_give_both_cameras(tmp_path, tiny_cfg):
+    """Episodes written by the robot stack's recorder: chest camera members, intervention flags."""
+    recorder = pytest.importorskip("services.teleop.recorder")
+    from services.policy.model import NormStats, default_transform, relative_camera_motion
+    from services.trainer.config import DatasetConfig
+    from services.trainer.synthetic import synthetic_episode
+    from shared.geometry import make_transform
+
+    T = 40
+    ep = synthetic_episode("robot_ep", T, seed=11)
+    chest = synthetic_episode("chest", T, size=(80, 60), seed=12)
+    offset = make_transform(None, np.array([0.0, 0.3, 0.1]))
+    iv = np.zeros(T, bool)
+    iv[5:20] = True
+    rob = recorder.RobotEpisode(
+        episode=ep, chest_rgb=chest.rgb, chest_depth=None, chest_T_c_w=np.stack([offset @ x for x in ep.T_c_w]),
+        chest_K=chest.K, joint_position=np.zeros((T, 26)), joint_velocity=np.zeros((T, 26)),
+        joint_target=np.zeros((T, 26)), command=ep.action, intervention=iv, mode=np.full(T, 2, np.uint8),
+        robot={"task": "synthetic", "success": True})
+    with recorder.RobotShardWriter(tmp_path / "robot", episodes_per_shard=4) as w:
+        w.write(rob)
+    shards = sorted(str(p) for p in (tmp_path / "robot").glob("*.tar"))
+    assert shards
+    specs = build_datasets([DatasetConfig("r", shards, segments="intervention")], {"r": shards}, None)
+    assert specs[0].frames == 15
+    sh = specs[0].shards[0]
+    le = load_episode(sh.path, sh.episodes[0], tiny_cfg.inputs.cameras, "intervention")
+    assert set(le.frames) == {"head", "chest"} and le.frames["chest"].shape[1:3] == (60, 80)
+    raw = SampleAssembler(tiny_cfg).assemble(le, 10, 0, 2)
+    assert set(raw["images"]) == {"head", "chest"}
+    np.testing.assert_allclose(raw["camera_motion"]["chest"],
+                               relative_camera_motion(le.T_c_w["chest"][10], le.T_c_w["chest"][39]))
+    out = default_transform(tiny_cfg, NormStats.identity())(raw, train=False)
+    assert out["camera_present"].tolist() == [True, True] and out["wm_camera_valid"].tolist() == [True, True]
