@@ -279,6 +279,21 @@ class Expert:
                 self.wrist[side] = interpolate_pose(self.wrist[side], target, gain)
             yield
 
+    def servo_position(self, side: str, name: str, p_goal: np.ndarray, seconds: float, gain: float = 0.2,
+                       every: int = 3, tol: float = 0.002) -> Script:
+        """Move the hand so the held object's centre comes to ``p_goal`` (orientation kept), watching
+        the object: it may sit in the hand differently than when it was grasped."""
+        n = max(1, int(round(seconds / self.dt)))
+        for k in range(n):
+            if k % every == 0:
+                err = np.asarray(p_goal) - self.pos(name)
+                if np.linalg.norm(err) < tol:
+                    return
+                W = self.wrist[side].copy()
+                W[:3, 3] += gain * err
+                self.wrist[side] = W
+            yield
+
     # ------------------------------------------------------------------ motion primitives (generators)
     def move(self, side: str, goal: np.ndarray, *, scale: float = 1.0, duration: float | None = None,
              hand: np.ndarray | None = None, abort: Callable[[], bool] | None = None) -> Script:

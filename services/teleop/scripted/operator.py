@@ -65,7 +65,8 @@ class ScriptedOperator:
     """A person at the teleoperation rig, played by a privileged expert."""
 
     def __init__(self, sim: Any, seed: int, *, dt: float = 0.01, glove: GloveCalibration | None = None,
-                 glove_hz: float = 80.0, style: Style | None = None, plan: InterventionPlan | None = None) -> None:
+                 glove_hz: float = 80.0, style: Style | None = None, plan: InterventionPlan | None = None,
+                 retries: int = 2, retry_min_time: float = 6.0) -> None:
         self.sim = sim
         self.dt = dt
         self.rng = np.random.default_rng([int(seed), 0x0BE7A7])
@@ -92,6 +93,11 @@ class ScriptedOperator:
         self._intervened_at: float | None = None
         self.interventions = 0
         self._at = list(plan.at) if plan else []
+        #: a person whose attempt did not work tries again while there is time (the script re-plans
+        #: from the current world: the object may be half-way, dropped, or pushed)
+        self.retries = retries
+        self.retry_min_time = retry_min_time
+        self.attempts = 1
 
     # ------------------------------------------------------------------ lifecycle
     def begin(self, driving: bool) -> None:
@@ -151,7 +157,11 @@ class ScriptedOperator:
         """Advance one control tick; ``robot_wrist_cam`` and ``robot_hand_q`` are what the operator
         sees of the robot (its commanded wrists in the camera frame, its hand joints)."""
         if self.driving:
-            self.expert.step()
+            if not self.expert.step() and self.attempts <= self.retries and self.plan is None:
+                ts = self.sim.task_state()
+                if not ts.success and ts.time_limit - ts.elapsed >= self.retry_min_time:
+                    self.attempts += 1
+                    self.expert.replan()
             if self.plan is not None:
                 self._maybe_hand_back(t)
             wish = {s: self.T_c_w @ self.expert.wrist[s] for s in SIDES}

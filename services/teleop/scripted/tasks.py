@@ -31,6 +31,17 @@ def lifted(ex: Expert, side: str, name: str, z0: float, dz: float) -> bool:
     return side in ex.touching(name) and ex.pos(name)[2] > z0 + dz
 
 
+def reachable_grasp(ex: Expert, side: str, name: str, *, pitch: float | None = None, heading: float | None = None,
+                    depth: float = 0.0) -> np.ndarray:
+    """The top grasp, steeper (fingers pointing more downward) if the arm cannot reach the default:
+    low, far-out targets otherwise bring the forearm down onto the table."""
+    G = ex.top_grasp(side, name, pitch=pitch, heading=heading, depth=depth)
+    if pitch is not None or ex.reach_error(side, G) < 0.004:
+        return G
+    cands = [G] + [ex.top_grasp(side, name, pitch=np.radians(p), heading=heading, depth=depth) for p in (35.0, 50.0)]
+    return ex.most_reachable(side, cands)
+
+
 def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int = 3, pitch: float | None = None,
           heading: float | None = None, depth: float = 0.0, hand: np.ndarray = CLOSED) -> Script:
     """Top grasp and lift; returns True when the object came up with the hand."""
@@ -38,7 +49,7 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
         if ex.time_left() < 3.0:
             return False
         z0 = float(ex.pos(name)[2])
-        G = ex.top_grasp(side, name, pitch=pitch, heading=heading, depth=depth)
+        G = reachable_grasp(ex, side, name, pitch=pitch, heading=heading, depth=depth)
         G[:3, 3] += ex.aim_error()
         pre = G.copy()
         pre[2, 3] += ex.uniform(*ex.style.approach_height)
@@ -59,8 +70,11 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
 
 
 def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float = 0.08, release: np.ndarray = PREGRASP,
-          descend_scale: float = 0.4, retreat: float = 0.1, upright: bool = True) -> Script:
+          descend_scale: float = 0.4, retreat: float = 0.1, upright: bool = True, roll: bool = False) -> Script:
     """Carry the held object so its centre is at ``p_goal`` (turned upright), release, retreat up.
+
+    ``roll`` (balls): loosen the grip, then lift away while the hand opens, so the fingers leave the
+    ball from above instead of sweeping it.
 
     Returns False if the object slipped out on the way (the caller re-grasps). Release order
     matters on this hand: fingers first, then the thumb. The fingers press the object toward the
@@ -76,10 +90,20 @@ def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float 
     if not (yield from ex.move(side, hover, scale=0.8, abort=slipped)):
         return False
     yield from ex.hesitate()
+    yield from ex.servo_position(side, name, p_goal + [0.0, 0.0, above], 0.8)  # line it up by eye
+    if slipped():
+        return False
+    R = ex.wrist[side][:3, :3]
     down = ex.wrist_for_object(side, name, p_goal, R)
     if not (yield from ex.move(side, down, scale=descend_scale, abort=slipped)):
         return False
     yield from ex.wait(0.1)
+    if roll:
+        loose = release.copy()
+        loose[1:] = 0.55 * CLOSED[1:]
+        yield from ex.hand_to(side, loose, 0.3)
+        yield from ex.together(ex.move_by(side, (0.0, 0.0, retreat), scale=0.6), ex.hand_to(side, release, 0.6))
+        return True
     q = ex.hand[side].copy()
     q[2:] = release[2:]
     yield from ex.hand_to(side, q, 0.4)
@@ -145,9 +169,9 @@ def place_on_plate(ex: Expert) -> Script:
         g = ex.refresh()["goal"]
         c = np.asarray(g["center"], dtype=np.float64)
         return np.array([c[0] + jitter[0] * g["radius"], c[1] + jitter[1] * g["radius"],
-                         float(g["surface_z"]) + half_height(ex, target) + (0.012 if ball else 0.004)])
+                         float(g["surface_z"]) + half_height(ex, target) + 0.004])
 
-    if (yield from pick_and_place(ex, side, target, goal, hand=CLOSED if ball else PINCH)):
+    if (yield from pick_and_place(ex, side, target, goal, hand=CLOSED if ball else PINCH, roll=ball)):
         yield from hold(ex, 1.5)
 
 
@@ -650,7 +674,9 @@ def wipe_stain(ex: Expert) -> Script:
         cells = [np.asarray(c, dtype=np.float64) for c in g["dirty_cells"]]
         if not cells or g["clean_fraction"] >= g["needed"] or ex.time_left() < 2.0:
             break
-        R = ex.upright_wrist(side, "sponge")
+        # keep the grasp's pitch: the sponge only needs to lie within 30 deg of flat, and levelling
+        # it would bring the forearm down to the table
+        R = ex.face_toward(side, ex.robot_wrist(side)[:3, :3], ex.refresh()["goal"]["stain_center"], blend=0.5)
         here = ex.pos("sponge")
         order = []
         pool = list(cells)
