@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -109,6 +110,7 @@ def collect_bus(tasks: Iterable[str], episodes: int, *, seed0: int = 0, out_dir:
                 node.rpc(rpc("simulator"), "resume", timeout=20)
                 op.begin(driving=True)
                 seq, finished_at, reason, success = 0, None, "timeout", False
+                rejects: Counter[str] = Counter()
                 period, nxt = 0.01, time.monotonic()
                 limit = float(info.get("time_limit", 30.0))
                 while True:
@@ -121,7 +123,7 @@ def collect_bus(tasks: Iterable[str], episodes: int, *, seed0: int = 0, out_dir:
                         break
                     wrists = {s: np.eye(4) for s in ("left", "right")}
                     sig = op.step(t, wrists, {s: np.zeros(6) for s in ("left", "right")})
-                    seq = publish_signals(pubs, sig, seq, __import__("collections").Counter())
+                    seq = publish_signals(pubs, sig, seq, rejects)
                     if op.finished:
                         finished_at = t if finished_at is None else finished_at
                         if t - finished_at >= give_up_after:

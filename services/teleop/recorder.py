@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from shared import robot
 from shared.geometry import invert_transform
 from shared.layout import change_frame
 
@@ -222,7 +223,7 @@ class EpisodeRecorder:
                       "reason": result.reason, "instruction": m["instruction"], "category": m["category"],
                       "hand": m["hand"], "interventions": [list(x) for x in result.interventions],
                       "intervention_frames": int(np.sum(r["intervention"])), "sim_time": result.sim_time,
-                      "fps": FPS, "joint_names": list(__import__("shared.robot", fromlist=["JOINT_NAMES"]).JOINT_NAMES),
+                      "fps": FPS, "joint_names": list(robot.JOINT_NAMES),
                       "cameras": list(self.cameras), "status": result.status}
         instructions = [m["instruction"]] + [s for s in m["instructions"] if s != m["instruction"]]
         ep = ef.Episode(

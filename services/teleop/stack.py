@@ -21,7 +21,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -29,7 +29,6 @@ from services.controller.calibration import HandEyeCalibration
 from services.controller.core import Controller, ControllerConfig
 from services.teleop.arbiter import Arbiter, ArbiterConfig, Mode, PolicyDriver, RobotView
 from services.teleop.scripted.operator import InterventionPlan, OperatorSignals, ScriptedOperator
-from shared import robot
 from shared.geometry import transform_to_pose
 from shared.layout import change_frame, state_vector
 from shared.schemas import GloveState, PedalEvent, TrackerPose
@@ -55,7 +54,7 @@ class EpisodeResult:
     status: dict[str, Any] = field(default_factory=dict)
 
 
-class Operator:
+class Operator(Protocol):
     """What the stack needs of an operator source (scripted, replay, keyboard, UDP device)."""
 
     def begin(self, driving: bool) -> None: ...
@@ -222,6 +221,3 @@ class RobotStack:
         arb.stop()
         return result
 
-
-def joint_vector_names() -> tuple[str, ...]:
-    return robot.JOINT_NAMES
