@@ -83,6 +83,59 @@ services:
     x-egosteer:
       ready: alive
 
+  # The unified robot stack: IK controller (100 Hz arms, 80 Hz hands), glove bridge (a device
+  # adapter on UDP; `egosteer teleop collect --bus` runs the scripted operator instead), the
+  # intervention arbiter (teleop / policy / intervention, RTC chunk execution) and the recorder.
+  controller:
+    <<: *image
+    command: ["egosteer", "run", "controller"]
+    environment:
+      <<: *bus-env
+    depends_on: [router, simulator]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "controller"]
+    x-egosteer:
+      ready: alive
+
+  teleop:
+    <<: *image
+    command: ["egosteer", "run", "teleop", "--set", "source=udp", "--set", "port=9870"]
+    environment:
+      <<: *bus-env
+    depends_on: [router]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "teleop"]
+    x-egosteer:
+      ready: alive
+
+  arbiter:
+    <<: *image
+    command: ["egosteer", "run", "arbiter", "--set", "mode=teleop"]
+    environment:
+      <<: *bus-env
+    depends_on: [router, controller]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "arbiter"]
+    x-egosteer:
+      ready: alive
+
+  recorder:
+    <<: *image
+    command: ["egosteer", "run", "recorder", "--set", "out_dir=/data/robot"]
+    environment:
+      <<: *bus-env
+    volumes:
+      - ./data:/data
+    depends_on: [router]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "egosteer", "ping", "recorder"]
+    x-egosteer:
+      ready: alive
+
   # EgoSmith curation: the job API (HTTP on 8088, leases over Zenoh) and horizontally scaled workers.
   #   curl -H "Authorization: Bearer $EGOSTEER_CURATION_TOKENS" -X POST localhost:8088/v1/jobs \
   #        -d '{"sources": ["egodex"], "dataset": "egodex", "quality": 8}'
