@@ -48,3 +48,26 @@ def eval_command(
     js, md = write(out, results, summary, title=f"Evaluation of {checkpoint}")
     console.print(markdown(summary, title=f"Evaluation of {checkpoint}"))
     console.print(f"wrote {md} and {js}")
+
+
+def loop_command(
+    tasks: Annotated[str, typer.Option(help="comma-separated task names")],
+    out: Annotated[Path, typer.Option(help="output directory (demos, runs, results, loop.json)")] = Path("runs/loop"),
+    demos: Annotated[int, typer.Option(help="scripted demonstrations per task")] = 50,
+    trials: Annotated[int, typer.Option(help="evaluation trials per task")] = 20,
+    dagger_attempts: Annotated[int, typer.Option(help="policy attempts per task in the DAgger round")] = 10,
+    posttrain_steps: Annotated[int, typer.Option(help="post-training optimizer steps")] = 3000,
+    dagger_steps: Annotated[int, typer.Option(help="refinement optimizer steps")] = 1000,
+    batch_size: Annotated[int, typer.Option()] = 16,
+) -> None:
+    """collect -> post-train -> evaluate -> DAgger round -> refine -> evaluate, in one command."""
+    from services.evaluation.evaluate import EvalError
+    from services.evaluation.loop import LoopConfig, run_loop
+
+    names = [t.strip() for t in tasks.split(",") if t.strip()]
+    try:
+        run_loop(LoopConfig(tasks=names, demos=demos, trials=trials, dagger_attempts=dagger_attempts,
+                            posttrain_steps=posttrain_steps, dagger_steps=dagger_steps, batch_size=batch_size), out)
+    except EvalError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)

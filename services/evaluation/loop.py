@@ -1,0 +1,103 @@
+"""The learning loop in simulation as one recipe (paper section 6, DESIGN.md section 1):
+
+collect scripted demonstrations -> post-train egosteer-tiny -> evaluate -> DAgger round (policy
+drives, the scripted operator intervenes, only intervention segments kept) -> refine -> evaluate.
+
+Every stage writes under ``out/`` (shards, runs, results) and the summary compares the two
+evaluations on the same seeds, so "did DAgger help" is answered by one command.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from services.evaluation.report import markdown, write
+
+
+@dataclass
+class LoopConfig:
+    tasks: list[str]
+    demos: int = 50
+    trials: int = 20
+    dagger_attempts: int = 10
+    posttrain_steps: int = 3000
+    dagger_steps: int = 1000
+    batch_size: int = 16
+    image_size: tuple[int, int] = (160, 120)
+    eval_seed0: int = 10_000
+    dagger_seed0: int = 20_000
+    dagger_weight: float = 5.0
+    latency_steps: int = 4
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+
+
+def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = print) -> dict[str, Any]:
+    from services.evaluation.dagger import dagger_round
+    from services.evaluation.evaluate import EvalConfig, Evaluator, check_tasks
+    from services.teleop.collect import collect
+    from services.trainer import recipe_config, train
+
+    check_tasks(cfg.tasks)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    say(f"[loop] 1/6 collecting {cfg.demos} scripted demonstrations per task for {', '.join(cfg.tasks)}")
+    demos = collect(cfg.tasks, cfg.demos, out_dir=out / "demos", image_size=cfg.image_size)
+    timings["collect_s"] = time.perf_counter() - t0
+    say(f"[loop]     {json.dumps(demos.by_task())}")
+
+    t = time.perf_counter()
+    say(f"[loop] 2/6 post-training egosteer-tiny for {cfg.posttrain_steps} steps")
+    post = train(recipe_config("posttrain", datasets={"demos": demos.shards}, run_dir=str(out / "posttrain"),
+                               steps=cfg.posttrain_steps, batch_size=cfg.batch_size, overrides=cfg.train_overrides))
+    timings["posttrain_s"] = time.perf_counter() - t
+
+    def evaluate(ck: Path, name: str) -> dict[str, Any]:
+        te = time.perf_counter()
+        ev = Evaluator(ck, EvalConfig(tasks=cfg.tasks, trials=cfg.trials, seed0=cfg.eval_seed0,
+                                      latency_steps=cfg.latency_steps, image_size=cfg.image_size))
+        trials, summary = ev.run()
+        write(out / name, trials, summary, title=f"{name} ({ck})")
+        timings[f"{name}_s"] = time.perf_counter() - te
+        say(markdown(summary, title=name))
+        return summary
+
+    say("[loop] 3/6 evaluating the post-trained policy")
+    before = evaluate(post.checkpoint, "eval_posttrain")
+
+    t = time.perf_counter()
+    say(f"[loop] 4/6 DAgger round: {cfg.dagger_attempts} policy attempts per task with a watching operator")
+    dag = dagger_round(post.checkpoint, cfg.tasks, cfg.dagger_attempts, out / "dagger", seed0=cfg.dagger_seed0,
+                       latency_steps=cfg.latency_steps, image_size=cfg.image_size)
+    timings["dagger_collect_s"] = time.perf_counter() - t
+    say(f"[loop]     {dag.interventions} interventions, {dag.segments} segments ({dag.segment_frames} frames), "
+        f"handover success {dag.handover_success_rate:.0%}")
+
+    t = time.perf_counter()
+    say(f"[loop] 5/6 refining on demonstrations + intervention segments for {cfg.dagger_steps} steps")
+    datasets = {"demos": demos.shards, **({"dagger": dag.shards} if dag.shards else {})}
+    refined = train(recipe_config("dagger", datasets=datasets, checkpoint=str(post.checkpoint), run_dir=str(out / "dagger_train"),
+                                  steps=cfg.dagger_steps, batch_size=cfg.batch_size, weights={"dagger": cfg.dagger_weight},
+                                  overrides=cfg.train_overrides))
+    timings["dagger_train_s"] = time.perf_counter() - t
+
+    say("[loop] 6/6 evaluating the refined policy on the same seeds")
+    after = evaluate(refined.checkpoint, "eval_dagger")
+    timings["total_s"] = time.perf_counter() - t0
+    result = {
+        "config": asdict(cfg), "timings": timings, "demos": demos.by_task(),
+        "dagger": {k: v for k, v in asdict(dag).items() if k != "shards"} | {"handover_success_rate": dag.handover_success_rate},
+        "posttrain_checkpoint": str(post.checkpoint), "dagger_checkpoint": str(refined.checkpoint),
+        "success_before": before["average_task_success"], "success_after": after["average_task_success"],
+        "gain_points": 100 * (after["average_task_success"] - before["average_task_success"]),
+    }
+    (out / "loop.json").write_text(json.dumps(result, indent=1, default=str))
+    say(f"[loop] average success {before['average_task_success']:.0%} -> {after['average_task_success']:.0%} "
+        f"({result['gain_points']:+.0f} points); total {timings['total_s'] / 60:.1f} min; {out / 'loop.json'}")
+    return result
