@@ -143,8 +143,8 @@ class PolicyService(Service):
                 self._busy = True
             try:
                 chunk = self.runtime.infer(req)
+                self.published += 1  # before the put: a client that sees the chunk sees the count
                 self.chunk_pub.put(chunk)
-                self.published += 1
             except RequestError as e:
                 self.node.rejects.reject(self.node.topics.action_chunk, e.cause, f" ({e})")
             except Exception:  # noqa: BLE001 - one bad request must not stop the server
