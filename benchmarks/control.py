@@ -6,10 +6,11 @@
 1. Step times, in process: the controller tick (mink IK for both arms + hand solver on its 80 Hz
    schedule) and the whole control tick (operator -> arbiter -> controller) over scripted episodes;
    p50/p99 and their ratio to the 10 ms period.
-2. Real time: the control loop paced at 100 Hz on a monotonic clock (operator, arbiter, controller,
-   physics of its own simulator), while a second process renders both cameras (RGB + depth) of the
-   same scene at 30 Hz in real time, as the simulator service does. A deadline miss is a tick whose
-   work ends after its 10 ms slot. Reported per 10,000 ticks (target < 10).
+2. Real time: the controller loop paced at 100 Hz on a monotonic clock, as the controller service
+   runs it (targets replay the arbiter output of scripted demonstrations), while a second process
+   runs the simulator as its service does: physics at 100 Hz in real time and both cameras (RGB +
+   depth, 320x240) at 30 Hz. A deadline miss is a tick whose work ends after its 10 ms slot.
+   Reported per 10,000 ticks (target < 10).
 3. Demonstrations per minute, in process: with recording (both cameras at 30 Hz, shards written)
    and without (success benchmark mode).
 """
@@ -66,75 +67,82 @@ def step_times(episodes: int) -> dict:
     return {"controller": _pct(ctrl_t), "full_tick": _pct(tick_t[1:]), "n": len(ctrl_t)}
 
 
-def _camera_load(task: str, seed: int, stop: mp.Event, fps: float = 30.0) -> None:
+def _simulator_load(task: str, seed: int, stop: mp.Event) -> None:
+    """What the simulator service does on its own process: physics paced at 100 Hz in real time,
+    both cameras (RGB + depth, 320x240) rendered at 30 Hz."""
     from services.simulator.core import Simulator
 
     sim = Simulator(image_size=(320, 240))
     sim.reset(task, seed)
     nxt = time.monotonic()
+    next_frame = 0.0
     while not stop.is_set():
         sim.step()
-        sim.render()  # head and chest, RGB + depth
-        nxt += 1.0 / fps
+        if sim.time + 1e-9 >= next_frame:
+            sim.render()
+            next_frame += 1 / 30
+        if sim.time > 20.0:
+            sim.reset(task, seed)
+            next_frame = 0.0
+        nxt += 0.01
         time.sleep(max(0.0, nxt - time.monotonic()))
 
 
-def realtime(ticks: int) -> dict:
-    """The control loop at 100 Hz in real time beside a rendering simulator process."""
-    from services.teleop.scripted.operator import ScriptedOperator
-    from services.teleop.stack import CONTROL_DT, RobotStack
+def _target_stream(ticks: int) -> list:
+    """Arbiter outputs (camera-frame wrist targets, hand joints) of scripted demonstrations, to replay."""
+    from services.teleop.stack import RobotStack
 
-    stop = mp.Event()
-    cam = mp.Process(target=_camera_load, args=("stack_cubes", 0, stop), daemon=True)
-    cam.start()
-    time.sleep(2.0)
     st = RobotStack(image_size=None)
-    misses = late_starts = done = 0
+    out: list = []
+    k = 0
+    while len(out) < min(ticks, 6000):
+        st.run_episode(TASKS[k % len(TASKS)], k,
+                       on_tick=lambda _s, o: out.append(({s: T.copy() for s, T in o.wrist.items()},
+                                                         {s: h.joints for s, h in o.hand.items()})))
+        k += 1
+    return out
+
+
+def realtime(ticks: int) -> dict:
+    """The controller loop at 100 Hz in real time (as the controller service runs it) while another
+    process runs the simulator with both cameras; targets replay a scripted demonstration."""
+    from services.controller.calibration import HandEyeCalibration
+    from services.controller.core import Controller
+
+    stream = _target_stream(ticks)
+    stop = mp.Event()
+    sim = mp.Process(target=_simulator_load, args=("stack_cubes", 0, stop), daemon=True)
+    sim.start()
+    time.sleep(2.0)
+    ctrl = Controller(HandEyeCalibration.factory())
+    misses = late = 0
     work: list[float] = []
-    seed = 0
+    slot = time.monotonic()
     try:
-        while done < ticks:
-            task = TASKS[seed % len(TASKS)]
-            st.reset(task, seed)
-            op = ScriptedOperator(st.sim, seed)
-            st.arbiter.on_engage = op.on_engage
-            st.arbiter.start("teleop", 0.0, st.robot_view())
-            op.begin(True)
-            slot = time.monotonic()
-            limit = st.sim.task_state().time_limit
-            while done < ticks and st.sim.time < limit - 1e-6:
-                t0 = time.monotonic()
-                if t0 > slot + CONTROL_DT:
-                    late_starts += 1
-                t = st.sim.time
-                view = st.robot_view()
-                sig = op.step(t, {s: view.wrist(s) for s in ("left", "right")}, view.hand_q)
-                st._feed(sig, int(t * 1e9))
-                out = st.arbiter.tick(t, view)
-                for s, T in out.wrist.items():
-                    st.controller.set_wrist_target(s, T, t)
-                for s, h in out.hand.items():
-                    if h.joints is not None:
-                        st.controller.set_hand_joints(s, h.joints, t)
-                cmd = st.controller.tick(t)
-                res = st.sim.step(cmd)
-                t1 = time.monotonic()
-                work.append(t1 - t0)
-                done += 1
-                if t1 > slot + CONTROL_DT:
-                    misses += 1
-                slot += CONTROL_DT
-                if slot < t1 - 0.1:  # resynchronise after a long stall instead of bursting
-                    slot = t1
-                time.sleep(max(0.0, slot - time.monotonic()))
-                if res.success or (op.finished and t > 1.0):
-                    break
-            seed += 1
+        for k in range(ticks):
+            t0 = time.monotonic()
+            if t0 > slot + 0.01:
+                late += 1
+            wr, hands = stream[k % len(stream)]
+            for s, T in wr.items():
+                ctrl.set_wrist_target(s, T, t0)
+            for s, q in hands.items():
+                if q is not None:
+                    ctrl.set_hand_joints(s, q, t0)
+            ctrl.tick(t0)
+            t1 = time.monotonic()
+            work.append(t1 - t0)
+            if t1 > slot + 0.01:
+                misses += 1
+            slot += 0.01
+            if slot < t1 - 0.1:
+                slot = t1
+            time.sleep(max(0.0, slot - time.monotonic()))
     finally:
         stop.set()
-        cam.join(5)
+        sim.join(5)
     p50, p99 = _pct(work)
-    return {"ticks": done, "misses": misses, "late_starts": late_starts, "per_10k": 1e4 * misses / max(done, 1),
+    return {"ticks": ticks, "misses": misses, "late_starts": late, "per_10k": 1e4 * misses / max(ticks, 1),
             "work_p50_ms": p50, "work_p99_ms": p99}
 
 
@@ -168,7 +176,7 @@ def main() -> None:
     print(f"whole in-process tick (operator, arbiter, controller, physics): p50 {f50:.2f} ms, p99 {f99:.2f} ms")
     if not a.skip_realtime:
         r = realtime(a.ticks)
-        print(f"real time at 100 Hz with a 30 Hz two-camera renderer running: {r['misses']} deadline misses in "
+        print(f"controller at 100 Hz in real time beside the simulator (physics 100 Hz, 2 cameras 30 Hz): {r['misses']} deadline misses in "
               f"{r['ticks']} ticks = {r['per_10k']:.1f} per 10,000 (target < 10); late starts {r['late_starts']}; "
               f"tick work p50 {r['work_p50_ms']:.2f} ms, p99 {r['work_p99_ms']:.2f} ms")
     for label, d in demos_per_minute(a.episodes).items():
