@@ -162,41 +162,24 @@ def enable_flex_attention(model: nn.Module) -> int:
     """Route every expert JointAttention through compiled FlexAttention; returns how many."""
     from torch.nn.attention.flex_attention import create_block_mask, flex_attention
 
-    from services.policy.model.layers import JointAttention, apply_rotary_pos_emb
+    from services.policy.model.layers import JointAttention
 
     flex = torch.compile(flex_attention, dynamic=True)
+
+    def attend(q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        valid = valid.bool()
+
+        def mask_mod(b, h, q_idx, kv_idx):
+            return valid[b, kv_idx]
+
+        bm = create_block_mask(mask_mod, q.shape[0], None, q.shape[2], keys.shape[2], device=q.device)
+        return flex(q, keys, values, block_mask=bm)
+
     n = 0
     for mod in model.modules():
-        if not isinstance(mod, JointAttention):
-            continue
-
-        def forward(x, rope, backbone_k, backbone_v, key_mask, self_key_mask=None, _m=mod):
-            B, S, _ = x.shape
-            shape = (B, S, _m.num_heads, _m.head_dim)
-            q = _m.q_norm(_m.q_proj(x).view(shape)).transpose(1, 2)
-            k = _m.k_norm(_m.k_proj(x).view(shape)).transpose(1, 2)
-            v = _m.v_proj(x).view(shape).transpose(1, 2)
-            cos, sin = rope
-            q, k = apply_rotary_pos_emb(q, k, cos, sin)
-            bk = _m.backbone_k_proj(backbone_k.to(x.dtype))
-            bv = _m.backbone_v_proj(backbone_v.to(x.dtype))
-            if _m.kv_groups > 1:
-                bk = bk.repeat_interleave(_m.kv_groups, dim=1)
-                bv = bv.repeat_interleave(_m.kv_groups, dim=1)
-            keys = torch.cat([bk, k], dim=2)
-            values = torch.cat([bv, v], dim=2)
-            own = self_key_mask if self_key_mask is not None else key_mask.new_ones(B, S)
-            valid = torch.cat([key_mask, own], dim=1).bool()
-
-            def mask_mod(b, h, q_idx, kv_idx):
-                return valid[b, kv_idx]
-
-            bm = create_block_mask(mask_mod, B, None, S, keys.shape[2], device=x.device)
-            out = flex(q, keys, values, block_mask=bm)
-            return _m.o_proj(out.transpose(1, 2).reshape(B, S, -1))
-
-        mod.forward = forward
-        n += 1
+        if isinstance(mod, JointAttention):
+            mod.attend = attend  # same projections as the model; only the kernel changes
+            n += 1
     return n
 
 

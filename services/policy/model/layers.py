@@ -117,7 +117,7 @@ class JointAttention(nn.Module):
             self.backbone_k_proj.weight.copy_(torch.eye(self.head_dim))
             self.backbone_v_proj.weight.copy_(torch.eye(self.head_dim))
 
-    def forward(
+    def project(
         self,
         x: torch.Tensor,
         rope: tuple[torch.Tensor, torch.Tensor],
@@ -125,8 +125,8 @@ class JointAttention(nn.Module):
         backbone_v: torch.Tensor,
         key_mask: torch.Tensor,
         self_key_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """x (B, S, D); backbone_k/v (B, H_kv, L, d); key_mask (B, L) True = real backbone token."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Queries, joint keys/values (projected backbone KV then own KV) and the key validity (B, L + S)."""
         B, S, _ = x.shape
         shape = (B, S, self.num_heads, self.head_dim)
         q = self.q_norm(self.q_proj(x).view(shape)).transpose(1, 2)
@@ -142,6 +142,24 @@ class JointAttention(nn.Module):
         keys = torch.cat([bk, k], dim=2)
         values = torch.cat([bv, v], dim=2)
         own = self_key_mask if self_key_mask is not None else key_mask.new_ones(B, S)
-        mask = torch.cat([key_mask, own], dim=1)[:, None, None, :]  # (B, 1, 1, L + S)
-        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
+        return q, keys, values, torch.cat([key_mask, own], dim=1)
+
+    @staticmethod
+    def attend(q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """The attention kernel (SDPA); the trainer swaps in FlexAttention by replacing this."""
+        return F.scaled_dot_product_attention(q, keys, values, attn_mask=valid[:, None, None, :])
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        rope: tuple[torch.Tensor, torch.Tensor],
+        backbone_k: torch.Tensor,
+        backbone_v: torch.Tensor,
+        key_mask: torch.Tensor,
+        self_key_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """x (B, S, D); backbone_k/v (B, H_kv, L, d); key_mask (B, L) True = real backbone token."""
+        B, S, _ = x.shape
+        q, keys, values, valid = self.project(x, rope, backbone_k, backbone_v, key_mask, self_key_mask)
+        out = self.attend(q, keys, values, valid)
         return self.o_proj(out.transpose(1, 2).reshape(B, S, -1))
