@@ -307,14 +307,23 @@ def press_button(ex: Expert) -> Script:
     yield from park(ex, other(side))
     g = ex.refresh()["goal"]
     top = np.asarray(g["press_point"], dtype=np.float64)
-    hd = ex.face_toward(side, np.eye(3), top[:2])[:, 0]  # a comfortable heading
-    pitch = np.radians(ex.uniform(55.0, 65.0))
-    fingers = np.array([np.cos(pitch) * hd[0], np.cos(pitch) * hd[1], -np.sin(pitch)])
-    back = np.array([np.sin(pitch) * hd[0], np.sin(pitch) * hd[1], np.cos(pitch)])
-    R = hand_frame(fingers, back)
-    tip = tip_offset(ex, side, POINT, 1) + [0.0, 0.0, 0.0]
-    tip_world = R @ tip
-    W = make_transform(R, top + [0.0, 0.0, 0.002] - tip_world)
+    hd0 = ex.face_toward(side, np.eye(3), top[:2])[:, 0]  # a comfortable heading
+    p0 = ex.uniform(55.0, 65.0)
+    tip = tip_offset(ex, side, POINT, 1)
+
+    def pointing(turn: float, pitch_deg: float) -> np.ndarray:
+        hd = axis_angle_to_matrix([0.0, 0.0, 1.0], turn) @ hd0
+        pitch = np.radians(pitch_deg)
+        fingers = np.array([np.cos(pitch) * hd[0], np.cos(pitch) * hd[1], -np.sin(pitch)])
+        back = np.array([np.sin(pitch) * hd[0], np.sin(pitch) * hd[1], np.cos(pitch)])
+        R = hand_frame(fingers, back)
+        return make_transform(R, top + [0.0, 0.0, 0.002] - R @ tip)
+
+    # the arm's comfortable way to point at it: a person turns or steepens the hand when the
+    # natural pose does not get the fingertip there (buttons across the body, far out)
+    cands = [pointing(0.0, p0)] + [pointing(turn, p) for p in (p0, 75.0, 45.0) for turn in (0.35, -0.35, 0.7, -0.7)
+                                   ] + [pointing(0.0, 75.0), pointing(0.0, 45.0)]
+    W = ex.most_reachable(side, cands)
     above = W.copy()
     above[2, 3] += 0.06
     yield from ex.move(side, above, hand=POINT)
