@@ -7,7 +7,15 @@ reason. All state changes are single SQL statements guarded by the expected curr
 late message from a worker that lost its lease changes nothing.
 
 URLs: ``sqlite:///relative/or/absolute/path.db``, ``sqlite://:memory:``, ``postgresql://user@host/db``
-(PostgreSQL needs the ``psycopg`` package).
+(PostgreSQL needs the ``psycopg`` package, version 3).
+
+The two back-ends run the same SQL (``?`` placeholders become ``%s`` for psycopg); where they
+differ: times are ``DOUBLE PRECISION`` (PostgreSQL's ``REAL`` is 4 bytes, which rounds a Unix time
+to minutes and breaks every lease), multi-statement changes run in an explicit transaction
+(``BEGIN IMMEDIATE`` on SQLite), and on PostgreSQL a lease is one ``UPDATE ... WHERE unit_id =
+(SELECT ... FOR UPDATE SKIP LOCKED) RETURNING``, so several coordinators on one database never
+hand out a unit twice. A PostgreSQL connection that dropped (server restart) is reopened once
+before a statement that runs outside a transaction.
 """
 
 from __future__ import annotations
@@ -17,21 +25,22 @@ import os
 import sqlite3
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator
 
 SCHEMA = [
     """CREATE TABLE IF NOT EXISTS jobs (
-        job_id TEXT PRIMARY KEY, dataset TEXT NOT NULL, quality REAL NOT NULL, sources TEXT NOT NULL,
+        job_id TEXT PRIMARY KEY, dataset TEXT NOT NULL, quality DOUBLE PRECISION NOT NULL, sources TEXT NOT NULL,
         options TEXT NOT NULL, out_dir TEXT NOT NULL, state TEXT NOT NULL, error TEXT NOT NULL DEFAULT '',
-        report TEXT, created REAL NOT NULL, updated REAL NOT NULL)""",
+        report TEXT, created DOUBLE PRECISION NOT NULL, updated DOUBLE PRECISION NOT NULL)""",
     """CREATE TABLE IF NOT EXISTS units (
         unit_id TEXT PRIMARY KEY, job_id TEXT NOT NULL, idx INTEGER NOT NULL, source TEXT NOT NULL,
         start_frame INTEGER NOT NULL DEFAULT 0, n_frames INTEGER,
         state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0, worker_id TEXT NOT NULL DEFAULT '',
-        lease_expires REAL NOT NULL DEFAULT 0, frames_done INTEGER NOT NULL DEFAULT 0,
+        lease_expires DOUBLE PRECISION NOT NULL DEFAULT 0, frames_done INTEGER NOT NULL DEFAULT 0,
         frames_total INTEGER NOT NULL DEFAULT 0, stage TEXT NOT NULL DEFAULT 'queued',
-        error TEXT NOT NULL DEFAULT '', result TEXT, updated REAL NOT NULL)""",
+        error TEXT NOT NULL DEFAULT '', result TEXT, updated DOUBLE PRECISION NOT NULL)""",
     "CREATE INDEX IF NOT EXISTS units_by_state ON units (state, job_id, idx)",
 ]
 
@@ -61,30 +70,83 @@ class JobStore:
             path = ":memory:" if path in ("", ":memory:") else path
             if path != ":memory:":
                 os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
-            self._conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+            self._conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None, timeout=10.0)
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=NORMAL")
             self._pg = False
+            self._psycopg = None
         elif url.startswith(("postgresql://", "postgres://")):
             try:
                 import psycopg  # type: ignore[import-not-found]
             except ImportError as e:
                 raise ImportError("a PostgreSQL job store needs the 'psycopg' package: pip install 'psycopg[binary]'") from e
+            self._psycopg = psycopg
             self._conn = psycopg.connect(url, autocommit=True)
             self._pg = True
         else:
             raise ValueError(f"unsupported job store URL {url!r} (sqlite:///path.db or postgresql://...)")
+        self._in_tx = False
         with self._lock:
-            for stmt in SCHEMA:
-                self._x(stmt)
+            if self._pg:
+                # CREATE ... IF NOT EXISTS races between processes on PostgreSQL; serialise it
+                with self._tx():
+                    self._x("SELECT pg_advisory_xact_lock(7470001)")
+                    for stmt in SCHEMA:
+                        self._x(stmt)
+            else:
+                for stmt in SCHEMA:
+                    self._x(stmt)
 
     # ------------------------------------------------------------------ low level
     def _x(self, sql: str, args: tuple = ()) -> Any:
+        if not self._pg:
+            cur = self._conn.cursor()
+            cur.execute(sql, args)
+            return cur
+        sql = sql.replace("?", "%s")
+        if self._conn.closed and not self._in_tx:
+            self._reconnect()
+        try:
+            cur = self._conn.cursor()
+            cur.execute(sql, args)
+            return cur
+        except self._psycopg.OperationalError:
+            # the server went away (restart, failover): reopen once, unless inside a transaction,
+            # whose earlier statements are lost with the old connection
+            if self._in_tx or not self._conn.closed:
+                raise
+            self._reconnect()
+            cur = self._conn.cursor()
+            cur.execute(sql, args)
+            return cur
+
+    def _reconnect(self) -> None:
+        try:
+            self._conn.close()
+        except Exception:  # noqa: BLE001 - it is already broken
+            pass
+        self._conn = self._psycopg.connect(self.url, autocommit=True)
+
+    @contextmanager
+    def _tx(self) -> Iterator[None]:
+        """One transaction (the caller holds ``_lock``): committed on success, rolled back on error."""
         if self._pg:
-            sql = sql.replace("?", "%s")
-        cur = self._conn.cursor()
-        cur.execute(sql, args)
-        return cur
+            if self._conn.closed:
+                self._reconnect()
+            self._in_tx = True
+            try:
+                with self._conn.transaction():
+                    yield
+            finally:
+                self._in_tx = False
+            return
+        self._x("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            self._x("ROLLBACK")
+            raise
+        self._x("COMMIT")
 
     def _rows(self, sql: str, args: tuple = ()) -> list[dict]:
         cur = self._x(sql, args)
@@ -101,19 +163,13 @@ class JobStore:
         """``units``: (source, start_frame, n_frames or None); default one unit per whole source."""
         units = units if units is not None else [(s, 0, None) for s in sources]
         now = time.time()
-        with self._lock:
-            self._x("BEGIN")
-            try:
-                self._x("INSERT INTO jobs (job_id, dataset, quality, sources, options, out_dir, state, created, updated)"
-                        " VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
-                        (job_id, dataset, quality, json.dumps(sources), json.dumps(options), out_dir, now, now))
-                for i, (src, start, n) in enumerate(units):
-                    self._x("INSERT INTO units (unit_id, job_id, idx, source, start_frame, n_frames, state, updated) "
-                            "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?)", (f"{job_id}-u{i:05d}", job_id, i, src, start, n, now))
-                self._x("COMMIT")
-            except Exception:
-                self._x("ROLLBACK")
-                raise
+        with self._lock, self._tx():
+            self._x("INSERT INTO jobs (job_id, dataset, quality, sources, options, out_dir, state, created, updated)"
+                    " VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+                    (job_id, dataset, float(quality), json.dumps(sources), json.dumps(options), out_dir, now, now))
+            for i, (src, start, n) in enumerate(units):
+                self._x("INSERT INTO units (unit_id, job_id, idx, source, start_frame, n_frames, state, updated) "
+                        "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?)", (f"{job_id}-u{i:05d}", job_id, i, src, start, n, now))
 
     def _job_row(self, r: dict) -> dict:
         r = dict(r)
@@ -151,7 +207,7 @@ class JobStore:
             return cur.rowcount == 1
 
     def cancel(self, job_id: str) -> bool:
-        with self._lock:
+        with self._lock, self._tx():
             ok = self.set_job(job_id, "cancelled", "cancelled by request")
             if ok:
                 self._x("UPDATE units SET state = 'cancelled', updated = ? WHERE job_id = ? AND state IN ('queued', 'leased')",
@@ -162,23 +218,28 @@ class JobStore:
     def lease(self, worker_id: str, lease_s: float) -> Lease | None:
         """Give the oldest queued unit of a live job to ``worker_id``."""
         now = time.time()
-        with self._lock:
-            lock = " FOR UPDATE SKIP LOCKED" if self._pg else ""
-            rows = self._rows("SELECT u.unit_id FROM units u JOIN jobs j ON j.job_id = u.job_id "
-                              "WHERE u.state = 'queued' AND j.state IN ('queued', 'running') "
-                              f"ORDER BY j.created, u.idx LIMIT 1{lock}")
+        pick = ("SELECT u.unit_id FROM units u JOIN jobs j ON j.job_id = u.job_id "
+                "WHERE u.state = 'queued' AND j.state IN ('queued', 'running') ORDER BY j.created, u.idx LIMIT 1")
+        sets = ("SET state = 'leased', worker_id = ?, lease_expires = ?, attempts = attempts + 1, "
+                "stage = 'leased', frames_done = 0, updated = ?")
+        with self._lock, self._tx():
+            if self._pg:
+                # one statement: concurrent coordinators skip each other's locked rows
+                rows = self._rows(f"UPDATE units {sets} WHERE state = 'queued' AND unit_id = "
+                                  f"({pick} FOR UPDATE OF u SKIP LOCKED) RETURNING *", (worker_id, now + lease_s, now))
+            else:  # BEGIN IMMEDIATE holds the database's write lock from the pick to the update
+                got = self._rows(pick)
+                if not got:
+                    return None
+                self._x(f"UPDATE units {sets} WHERE unit_id = ? AND state = 'queued'",
+                        (worker_id, now + lease_s, now, got[0]["unit_id"]))
+                rows = self._rows("SELECT * FROM units WHERE unit_id = ?", (got[0]["unit_id"],))
             if not rows:
                 return None
-            uid = rows[0]["unit_id"]
-            cur = self._x("UPDATE units SET state = 'leased', worker_id = ?, lease_expires = ?, attempts = attempts + 1, "
-                          "stage = 'leased', frames_done = 0, updated = ? WHERE unit_id = ? AND state = 'queued'",
-                          (worker_id, now + lease_s, now, uid))
-            if cur.rowcount != 1:
-                return None
-            r = self._rows("SELECT * FROM units WHERE unit_id = ?", (uid,))[0]
+            r = rows[0]
             self._x("UPDATE jobs SET state = 'running', updated = ? WHERE job_id = ? AND state = 'queued'", (now, r["job_id"]))
-            return Lease(r["unit_id"], r["job_id"], r["source"], r["attempts"], r["lease_expires"], r["start_frame"],
-                         r["n_frames"])
+        return Lease(r["unit_id"], r["job_id"], r["source"], int(r["attempts"]), float(r["lease_expires"]),
+                     int(r["start_frame"]), r["n_frames"])
 
     def heartbeat(self, unit_id: str, worker_id: str, lease_s: float, frames_done: int = 0, frames_total: int = 0,
                   stage: str = "") -> bool:
@@ -198,18 +259,26 @@ class JobStore:
                           (json.dumps(result, default=str), time.time(), unit_id, worker_id))
             return cur.rowcount == 1
 
+    def release(self, unit_id: str, worker_id: str) -> bool:
+        """A worker shutting down hands its unit back without using up an attempt."""
+        with self._lock:
+            cur = self._x("UPDATE units SET state = 'queued', stage = 'queued', worker_id = '', "
+                          "attempts = attempts - 1, updated = ? WHERE unit_id = ? AND worker_id = ? AND state = 'leased'",
+                          (time.time(), unit_id, worker_id))
+            return cur.rowcount == 1
+
     def fail(self, unit_id: str, worker_id: str, error: str, max_attempts: int, retry: bool = True) -> str | None:
         """A worker reports a failure: requeue (while attempts remain and ``retry``) or fail the unit."""
-        with self._lock:
+        with self._lock, self._tx():
             rows = self._rows("SELECT attempts FROM units WHERE unit_id = ? AND worker_id = ? AND state = 'leased'",
                               (unit_id, worker_id))
             if not rows:
                 return None
             new = "queued" if retry and rows[0]["attempts"] < max_attempts else "failed"
-            self._x("UPDATE units SET state = ?, stage = ?, error = ?, worker_id = '', updated = ? "
-                    "WHERE unit_id = ? AND worker_id = ? AND state = 'leased'",
-                    (new, new, error[:2000], time.time(), unit_id, worker_id))
-            return new
+            cur = self._x("UPDATE units SET state = ?, stage = ?, error = ?, worker_id = '', updated = ? "
+                          "WHERE unit_id = ? AND worker_id = ? AND state = 'leased'",
+                          (new, new, error[:2000], time.time(), unit_id, worker_id))
+            return new if cur.rowcount == 1 else None
 
     def expire(self, max_attempts: int) -> list[tuple[str, str]]:
         """Leases past their deadline: back to the queue, or failed after ``max_attempts``."""

@@ -256,11 +256,7 @@ class Coordinator:
 
     def release(self, p: dict) -> dict:
         """A worker shutting down hands its unit back without using up an attempt."""
-        with self.store._lock:
-            cur = self.store._x("UPDATE units SET state = 'queued', stage = 'queued', worker_id = '', "
-                                "attempts = attempts - 1, updated = ? WHERE unit_id = ? AND worker_id = ? AND state = 'leased'",
-                                (time.time(), str(p.get("unit_id")), str(p.get("worker_id"))))
-        return {"released": cur.rowcount == 1}
+        return {"released": self.store.release(str(p.get("unit_id")), str(p.get("worker_id")))}
 
     def tick(self) -> None:
         for uid, new in self.store.expire(self.settings.max_attempts):

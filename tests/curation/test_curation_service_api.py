@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 import pytest
@@ -110,19 +111,16 @@ def test_release_does_not_use_an_attempt(env):
     assert co.lease({"worker_id": "w2"})["unit"]["attempt"] == 1
 
 
-def test_job_store_is_durable(env, tmp_path):
+def test_job_store_is_durable(env, tmp_path, monkeypatch):
     root, _, settings, store, c = env
     job = c.post("/v1/jobs", json={"sources": [str(root / "a.mp4")], "dataset": "d"}, headers=H).json()
     store.close()
     again = JobStore(settings.db)
     assert again.get_job(job["job_id"])["state"] == "queued" and len(again.units(job["job_id"])) == 1
     again.close()
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # as on a machine without it: a clear message
     with pytest.raises(ImportError, match="psycopg"):
-        try:
-            import psycopg  # noqa: F401
-            pytest.skip("psycopg installed: a PostgreSQL URL would try to connect")
-        except ImportError:
-            JobStore("postgresql://nobody@127.0.0.1:1/none")
+        JobStore("postgresql://nobody@127.0.0.1:1/none")
     with pytest.raises(ValueError):
         JobStore("mysql://x")
 
