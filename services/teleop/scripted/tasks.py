@@ -408,7 +408,12 @@ def open_drawer(ex: Expert) -> Script:
     W = ex.most_reachable(side, cands)
     away = W.copy()  # first in front of the cabinet at the handle's height, well clear of it
     away[:3, 3] += pull * 0.2 + [0.0, 0.0, 0.01]
-    yield from ex.move(side, away, hand=OPEN)
+    # back toward the body first, above the cabinet, then down in front of it: coming down and back
+    # in one sweep, the fingers hook the upper drawer's handle and drag it open (measured)
+    high = away.copy()
+    high[2, 3] = max(float(ex.wrist[side][2, 3]), float(away[2, 3]) + 0.12)
+    yield from ex.move(side, high, hand=OPEN)
+    yield from ex.move(side, away, scale=0.8)
     front = W.copy()
     front[:3, 3] += pull * 0.05 + [0.0, 0.0, 0.008]
     yield from ex.move(side, front, scale=0.6)
