@@ -127,14 +127,27 @@ def load_training_checkpoint(directory: Path, *, model: torch.nn.Module, optimiz
                              info: DistInfo) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """Restore model and optimizer in place; returns (trainer state, this rank's data state or None)."""
     import torch.distributed.checkpoint as dcp
-    from torch.distributed.checkpoint.state_dict import get_state_dict, set_state_dict
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
 
     msd, osd = get_state_dict(model, optimizer)
+    # A fresh optimizer has state for every trainable parameter; the saved one only for those that
+    # ever received a gradient (e.g. the last backbone layer's query projection feeds nothing when
+    # the experts read only its keys and values). Those few start from zero state, as they would
+    # have; a missing *model* key is an error.
+    saved = set(dcp.FileSystemReader(str(directory / "train")).read_metadata().state_dict_metadata)
+    missing_model = [k for k in msd if f"model.{k}" not in saved]
+    if missing_model:
+        raise RuntimeError(f"{directory} lacks model weights {missing_model[:5]} (of {len(missing_model)}): "
+                           "not a checkpoint of this model")
+    state = osd.get("state", {})
+    for fqn in [f for f, st in state.items() if any(f"optim.state.{f}.{k}" not in saved for k in st)]:
+        del state[fqn]
     sd = {"model": msd, "optim": osd}
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="torch.distributed is disabled")
         dcp.load(sd, checkpoint_id=str(directory / "train"), no_dist=not info.distributed)
-    set_state_dict(model, optimizer, model_state_dict=sd["model"], optim_state_dict=sd["optim"])
+    set_state_dict(model, optimizer, model_state_dict=sd["model"], optim_state_dict=sd["optim"],
+                   options=StateDictOptions(strict=False))  # model keys were checked above
     trainer_state = json.loads((directory / "trainer.json").read_text())
     dp = directory / "data" / f"rank_{info.rank:05d}.json"
     data_state = json.loads(dp.read_text()) if dp.is_file() else None

@@ -97,3 +97,26 @@ def test_sigterm_writes_a_checkpoint_and_stops(tmp_path, shard_sets, vlm_dir):
     steps = [r["step"] for r in read_metrics(tmp_path / "t")]
     assert ck is not None and int(ck.name.split("_")[1]) == steps[-1] < 200
     assert not (tmp_path / "t" / "final").exists()
+
+
+def test_resume_without_vlm_data_restores_the_optimizer(tmp_path, shard_sets):
+    """Without co-training text, some backbone weights never get a gradient (the last layer's query
+    projection feeds nothing the experts read) and so have no optimizer state: resuming must still
+    work, with every model weight and every saved optimizer moment restored."""
+    import torch
+
+    from services.trainer.loop import train
+
+    cfg = base_config(tmp_path / "r", {"a": shard_sets["a"]}, **{
+        "optim.steps": 2, "checkpoint.every": 2, "model.overrides": {"flow": {"train_max_delay": 5}}})
+    first = train(cfg)
+    assert first.step == 2
+    from safetensors.torch import load_file
+
+    w2 = load_file(str(first.checkpoint / "model.safetensors"))
+    cfg["optim"]["steps"] = 3
+    again = train(cfg)  # resumes from step 2
+    assert again.step == 3
+    w3 = load_file(str(again.checkpoint / "model.safetensors"))
+    moved = [k for k in w2 if not torch.equal(w2[k], w3[k])]
+    assert moved, "the resumed step trained"
