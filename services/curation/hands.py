@@ -67,7 +67,8 @@ class MediaPipeHandDetector:
     complexity 0 with defaults finds about one hand per frame on EgoDex. MediaPipe labels
     handedness for a mirrored selfie image, so ``head_mounted=True`` swaps the labels. The legacy
     graph reports only hands whose presence passed ``min_detection_confidence``; the score we
-    expose (and gate on) is the handedness classifier's score of that hand.
+    expose (and gate on) is the handedness classifier's score of that hand. The same hand reported
+    twice (tracked and re-detected) is kept once (:func:`suppress_duplicates`).
     """
 
     model_complexity: int = 1
@@ -76,6 +77,7 @@ class MediaPipeHandDetector:
     max_num_hands: int = 2
     head_mounted: bool = True
     box_pad: float = 0.15
+    duplicate_overlap: float = 0.8  # see suppress_duplicates
     name: str = "mediapipe"
     _hands: object | None = field(default=None, init=False, repr=False)
 
@@ -125,8 +127,32 @@ class MediaPipeHandDetector:
                 world = None if wl is None else np.array([[p.x, p.y, p.z] for p in wl.landmark], dtype=np.float64)
                 dets.append(HandDetection(box_from_landmarks(xy, self.box_pad), score, side,
                                           xy * np.array([w, h]), world))
-            out.append(resolve_sides(dets))
+            out.append(resolve_sides(suppress_duplicates(dets, self.duplicate_overlap)))
         return out
+
+
+def suppress_duplicates(dets: list[HandDetection], max_overlap: float = 0.8) -> list[HandDetection]:
+    """Drop a detection whose box lies mostly inside a higher-scoring one: the same hand twice.
+
+    In video mode MediaPipe now and then reports a tracked hand and a fresh palm detection of the
+    same hand as two hands (a box fully inside the other, IoU 0.6-0.7); the hand gate would count
+    them as two hands. A detector with non-maximum suppression (YOLO) reports such a hand once.
+    ``max_overlap`` is the intersection over the smaller box's area.
+    """
+    keep: list[HandDetection] = []
+    for d in sorted(dets, key=lambda d: -d.score):
+        if all(_overlap_of_smaller(d.box, k.box) < max_overlap for k in keep):
+            keep.append(d)
+    return keep
+
+
+def _overlap_of_smaller(a: np.ndarray, b: np.ndarray) -> float:
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    if iw <= 0 or ih <= 0:
+        return 0.0
+    small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return float(iw * ih / small) if small > 0 else 0.0
 
 
 def resolve_sides(dets: list[HandDetection]) -> list[HandDetection]:

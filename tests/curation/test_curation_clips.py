@@ -75,25 +75,56 @@ def test_egodex_lid_needs_the_dataset_calibrated_area_bound(clip_cache):
     assert res2.report.clips[0]["verdict"] == "kept", res2.report.drops
 
 
+VITRA = "vitra__ego4d_03cc49c3_spray_bottle.mp4"
+
+
 @pytest.mark.xfail(strict=True, reason=(
-    "manifest says keep, the paper's rules say reject: the head pans >10 % of the width within 15 frames "
-    "(camera gate), the left hand leaves the view (hand gate needs two) and MediaPipe loses the reaching "
-    "hand for 5 frames; reported to the lead"))
+    "manifest says keep; the paper's rules reject it and no faithful reading of them keeps it. Hand gate "
+    "(>= 2 valid hands per frame): only the right hand is in view (VITRA's own annotation marks the left hand "
+    "invalid in all 25 frames), so no frame can pass; MediaPipe's second detections are the right hand twice "
+    "(frames 2 and 5, now suppressed) or a 0.8-1.1 % false positive on the bottle top (frames 5-13, under the 2 % "
+    "area bound). Camera gate: the head turns 17-36 deg within 15 frames from frame 8 on (VITRA's camera poses); "
+    "the LK similarity translation is 0.14-0.22 of the longer side in frames 11-14 and 18-24 (bound 0.10). "
+    "Details in services/curation/README.md"))
 def test_vitra_spray_bottle_kept_under_paper_rules(clip_cache):
-    res = clip_cache.curate("vitra__ego4d_03cc49c3_spray_bottle.mp4", **KEEP_KW)
+    res = clip_cache.curate(VITRA, **KEEP_KW)
     assert res.report.clips[0]["verdict"] == "kept"
 
 
+def _vitra_pose_shift(ann: dict, lookback: int = 15) -> np.ndarray:
+    """Image-centre displacement over ``lookback`` frames implied by VITRA's camera rotations, as a
+    fraction of the 480 px longer side (the camera gate's quantity for a rotating head)."""
+    K = np.array(ann["intrinsics"], float) * np.array([[480 / 1440], [368 / 1080], [1]])
+    E = np.asarray(ann["extrinsics"], float)  # world to camera
+    out = []
+    for t in range(len(E)):
+        p = max(0, t - lookback)
+        d = E[p][:3, :3] @ E[t][:3, :3].T @ np.array([0.0, 0.0, 1.0])  # frame t's optical axis, in camera p
+        out.append(np.hypot(K[0, 0] * d[0] / d[2], K[1, 1] * d[1] / d[2]) / 480)
+    return np.array(out)
+
+
 def test_vitra_spray_bottle_fails_both_gates_for_the_stated_reasons(clip_cache):
-    res = clip_cache.curate("vitra__ego4d_03cc49c3_spray_bottle.mp4", **KEEP_KW)
+    res = clip_cache.curate(VITRA, **KEEP_KW)
     s = res.scan
-    assert s.n == 25
-    assert np.nanmax(np.where(np.isfinite(s.cam_frac), s.cam_frac, np.nan)) > 0.10
-    assert s.hand_ok.mean() < 0.2  # at most one valid hand in most frames: the left hand leaves the view
-    # and MediaPipe loses the reaching hand for a run of frames (motion blur), so even a
-    # single-hand profile leaves only pieces shorter than the 15-frame minimum
+    assert s.n == 25 and s.work_size == (480, 368)  # native size: the 960 work side never upscales
+    # the clip's own (pseudo) ground truth: one hand in view the whole time
+    ann_path = res.report.clips[0]["path"].replace(".mp4", "_annotation.npy")
+    ann = np.load(ann_path, allow_pickle=True).item()
+    assert not np.asarray(ann["left"]["kept_frames"]).any() and np.asarray(ann["right"]["kept_frames"]).all()
+    # hand gate: never two valid hands; confidence is never what decides (every score >= 0.30)
+    n_valid = np.array([sum(box_valid(d)[0] for d in ds) for ds in s.dets])
+    assert n_valid.max() <= 1 and not s.hand_ok.any()
+    assert all(d.score >= 0.30 for ds in s.dets for d in ds)
     n_hands = np.array([len(d) for d in s.dets])
-    assert (n_hands[10:20] == 0).sum() >= 3
+    assert (n_hands[10:20] == 0).sum() >= 3  # MediaPipe loses the reaching hand (motion blur, image edge)
+    # camera gate: the head turns; the poses put the 15-frame centre shift over 10 % from frame 8 on,
+    # and the LK fit measures over 10 % in most of those frames
+    shift = _vitra_pose_shift(ann)
+    assert (shift[8:] > 0.10).all() and shift.max() > 0.25
+    frac = np.where(np.isfinite(s.cam_frac), s.cam_frac, np.inf)
+    assert (frac[8:] > 0.10).sum() >= 8 and (frac[:8] <= 0.10).all()
+    assert prefilter_segments(s, PrefilterConfig())[1] == []
 
 
 def test_egodex_native_import_keeps_all_three(clip_cache):

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.curation.hands import HandDetection, SideTracker, box_from_landmarks
+from services.curation.hands import HandDetection, SideTracker, box_from_landmarks, suppress_duplicates
 from services.curation.prefilter import (CameraGate, PrefilterConfig, box_valid, calibrate_min_area,
                                          camera_gate_decision, grid_points, hand_gate, segments_from_valid,
                                          similarity_translation)
@@ -127,6 +127,25 @@ def test_hand_gate_needs_two_valid_hands():
     r = hand_gate([good[0], small], CFG)
     assert not r.ok and r.n_valid == 1 and r.reasons == ["too small"]
     assert hand_gate([good[0], small, good[1]], CFG).ok  # a bystander's small hand does not matter
+
+
+@pytest.mark.parametrize("inside, dropped", [(1.0, True), (0.81, True), (0.79, False), (0.3, False)])
+def test_the_same_hand_reported_twice_counts_once(inside, dropped):
+    """A box that lies mostly (>= 0.8 of its area) inside a higher-scoring one is that hand again:
+    without this a one-hand frame passed the two-hand rule."""
+    outer = det(0.50, 0.50, 0.80, 0.90, score=0.95, side="right")
+    x0 = 0.80 - inside * 0.12  # a 0.12 x 0.2 box, ``inside`` of its width within the outer box
+    inner = det(x0, 0.60, x0 + 0.12, 0.80, score=0.90, side="left")
+    assert hand_gate([inner, outer], CFG).ok  # both boxes valid on their own
+    got = suppress_duplicates([inner, outer])
+    assert got[0] is outer and (len(got) == 1) == dropped
+    assert hand_gate(got, CFG).ok is (not dropped)
+
+
+def test_separate_hands_are_not_suppressed():
+    hands = [det(0.20, 0.60, 0.45, 0.95, 0.8), det(0.40, 0.55, 0.70, 0.95, 0.9, "right")]  # touching, overlapping a little
+    assert suppress_duplicates(hands) == [hands[1], hands[0]]
+    assert suppress_duplicates([]) == []
 
 
 def test_segments_cut_only_at_three_invalid_frames():
