@@ -18,6 +18,8 @@ def eval_command(
     videos: Annotated[bool, typer.Option(help="write a head-camera video per trial")] = False,
     width: Annotated[int, typer.Option(help="render width")] = 160,
     height: Annotated[int, typer.Option(help="render height")] = 120,
+    prefix_mode: Annotated[str, typer.Option(help="rtc: chunks conditioned on the committed prefix (training-time RTC); "
+                                                  "naive: unconditioned chunks with the prefix pasted (the no-RTC baseline)")] = "rtc",
 ) -> None:
     """Evaluate a checkpoint in simulation (in one process, faster than real time)."""
     from rich.console import Console
@@ -27,8 +29,11 @@ def eval_command(
     from services.evaluation.report import markdown, write
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
+    if prefix_mode not in ("rtc", "naive"):
+        typer.echo(f"error: --prefix-mode must be rtc or naive, got {prefix_mode!r}", err=True)
+        raise typer.Exit(2)
     cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
-                     video_dir=out / "videos" if videos else None)
+                     video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode)
     console = Console()
     try:
         ev = Evaluator(checkpoint, cfg)

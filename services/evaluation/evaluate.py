@@ -41,6 +41,7 @@ class EvalConfig:
     video_dir: Path | None = None
     num_steps: int | None = None
     max_time_s: float | None = None  # cut trials short (tests); default: each task's time limit
+    prefix_mode: str = "rtc"  # "naive": the no-RTC baseline (unconditioned chunks, prefix pasted)
 
 
 def check_tasks(tasks: Sequence[str]) -> list[str]:
@@ -52,7 +53,7 @@ def check_tasks(tasks: Sequence[str]) -> list[str]:
     return list(tasks)
 
 
-def check_checkpoint(checkpoint: Path | str, delay: int) -> dict[str, Any]:
+def check_checkpoint(checkpoint: Path | str, delay: int, prefix_mode: str = "rtc") -> dict[str, Any]:
     """Refuse a checkpoint built for another action layout or not trained for the deployment delay."""
     import json
 
@@ -65,7 +66,7 @@ def check_checkpoint(checkpoint: Path | str, delay: int) -> dict[str, Any]:
     if action_dim is not None and int(action_dim) != STATE_DIM:
         raise EvalError(f"checkpoint predicts {action_dim}-D actions; this robot's layout is {STATE_DIM}-D")
     max_delay = _find(cfg, "train_max_delay")
-    if max_delay is not None and int(max_delay) < delay:
+    if max_delay is not None and int(max_delay) < delay and prefix_mode == "rtc":
         raise EvalError(f"checkpoint was trained for delays up to {max_delay}; evaluation runs at delay {delay} "
                         "(post-train with d ~ U{0..5}, or pass --latency-steps)")
     return {"config": cfg, "bytes": len(flat)}
@@ -106,12 +107,58 @@ def right_object(priv0: dict[str, Any], priv1: dict[str, Any]) -> tuple[bool | N
     return not moved, moved
 
 
+class ExecutionTrace:
+    """What the RTC ablation measures, per trial: execution pauses and jerk at vs inside chunk seams.
+
+    One sample per action step (30 Hz) while the policy drives: the absolute target executed and
+    the id of the chunk it came from. A pause is a tick with no fresh action (the executor held);
+    jerk is the third difference of the wrist-position targets (both hands), split by whether its
+    4-step window spans a change of chunk.
+    """
+
+    def __init__(self) -> None:
+        from services.teleop.rtc import ChunkBoundaryJerk
+
+        self.jerk = ChunkBoundaryJerk()
+        self.pauses = 0
+        self.steps = 0
+        self._last_step = -1
+        self._last_chunk = None
+
+    def on_tick(self, arbiter: Any, out: Any) -> None:
+        from services.teleop.arbiter import Mode
+
+        if out.mode != Mode.POLICY or out.action_step <= self._last_step:
+            return
+        self._last_step = out.action_step
+        ex = arbiter.executor
+        if ex.last_chunk_id < 0 and ex.stats.chunks == 0:
+            return  # start-up: holding the start state until the first chunk
+        self.steps += 1
+        if not ex.last_fresh:
+            self.pauses += 1
+        target = arbiter._target
+        if target is None:
+            return
+        boundary = self._last_chunk is not None and ex.last_chunk_id != self._last_chunk
+        self._last_chunk = ex.last_chunk_id
+        self.jerk.add(np.asarray(target)[WRIST_POS_DIMS], boundary)
+
+    def summary(self) -> dict[str, float]:
+        j = self.jerk.sums() if len(self.jerk.executed) >= 4 else {"boundary_sum": 0.0, "boundary_n": 0,
+                                                                    "inside_sum": 0.0, "inside_n": 0}
+        return {"steps": self.steps, "pauses": self.pauses, **j}
+
+
+WRIST_POS_DIMS = np.r_[0:3, 24:27]
+
+
 class Evaluator:
     """Holds one robot stack and one policy runtime across trials."""
 
     def __init__(self, checkpoint: Path | str, config: EvalConfig, runtime: Any | None = None):
         check_tasks(config.tasks)
-        check_checkpoint(checkpoint, config.latency_steps)
+        check_checkpoint(checkpoint, config.latency_steps, config.prefix_mode)
         from services.teleop.policy_drivers import RuntimePolicy
         from services.teleop.stack import RobotStack
 
@@ -121,7 +168,8 @@ class Evaluator:
             from services.policy.runtime import PolicyRuntime
 
             torch.set_num_threads(1)
-            runtime = PolicyRuntime(checkpoint, device="cpu", num_steps=config.num_steps, max_frame_age_s=1.0)
+            runtime = PolicyRuntime(checkpoint, device="cpu", num_steps=config.num_steps, max_frame_age_s=1.0,
+                                    prefix_mode=config.prefix_mode)
         self.config = config
         self.checkpoint = Path(checkpoint)
         self._instruction = ""
@@ -138,9 +186,12 @@ class Evaluator:
         state: dict[str, Any] = {}
         kind = "template"
 
+        smooth = ExecutionTrace()
+
         def on_tick(stack: Any, out: Any) -> None:
             if "priv0" not in state:
                 state["priv0"] = stack.sim.privileged()
+            smooth.on_tick(stack.arbiter, out)
 
         try:
             # The instruction is known only after reset: peek it with a cheap reset of the same seed.
@@ -171,7 +222,8 @@ class Evaluator:
                           time_to_success_s=res.sim_time if res.success else None, reason=res.reason,
                           instruction=instr, instruction_kind=kind, right_object=ro, wrong_objects_moved=moved,
                           interventions=len(res.interventions), wall_s=time.perf_counter() - t0,
-                          extra={"executor": res.status.get("arbiter", {}).get("executor", {})})
+                          extra={"executor": res.status.get("arbiter", {}).get("executor", {}),
+                                 "execution": smooth.summary()})
         except Exception as e:  # noqa: BLE001 - a crashed trial is a failed trial with its reason
             trial = Trial(task=task, category=category, seed=seed, success=False, progress=0.0, time_to_success_s=None,
                           reason="error", instruction=self._instruction, instruction_kind=kind,

@@ -59,12 +59,26 @@ def summarize(trials: list[Trial]) -> dict[str, Any]:
     categories = {c: block(ts) for c, ts in sorted(cats.items())}
     unseen = [t for t in trials if t.instruction_kind == "unseen_paraphrase"]
     return {
+        "execution": execution(trials),
         "tasks": tasks,
         "categories": categories,
         "overall": block(trials),
         "average_task_success": _mean([v["success_rate"] for v in tasks.values()]),
         "unseen_paraphrases": block(unseen) if unseen else None,
     }
+
+
+def execution(trials: list[Trial]) -> dict[str, Any] | None:
+    """Pauses and chunk-seam jerk pooled over all trials (the RTC ablation's two measures)."""
+    ex = [t.extra["execution"] for t in trials if isinstance(t.extra.get("execution"), dict)]
+    if not ex:
+        return None
+    tot = {k: sum(e.get(k, 0) for e in ex) for k in ("steps", "pauses", "boundary_sum", "boundary_n", "inside_sum", "inside_n")}
+    jb = tot["boundary_sum"] / tot["boundary_n"] if tot["boundary_n"] else float("nan")
+    ji = tot["inside_sum"] / tot["inside_n"] if tot["inside_n"] else float("nan")
+    return {"policy_steps": tot["steps"], "pauses": tot["pauses"],
+            "pause_rate": tot["pauses"] / tot["steps"] if tot["steps"] else float("nan"),
+            "jerk_boundary": jb, "jerk_inside": ji, "jerk_ratio": jb / ji if ji and not math.isnan(ji) else float("nan")}
 
 
 def _pct(x: float | None) -> str:
@@ -87,6 +101,11 @@ def markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
     o = summary["overall"]
     lines += ["", f"Average task success: **{_pct(summary['average_task_success'])}**; overall {o['successes']}/{o['trials']}; "
               f"right object when successful: {_pct(o['right_object_rate'])}."]
+    ex = summary.get("execution")
+    if ex:
+        lines.append(f"Execution: {ex['pauses']} pauses in {ex['policy_steps']} policy steps; wrist jerk at chunk seams "
+                     f"{_num(ex['jerk_boundary'])} vs inside chunks {_num(ex['jerk_inside'])} m/s^3 "
+                     f"(ratio {_num(ex['jerk_ratio'], '{:.2f}')}).")
     if summary.get("unseen_paraphrases"):
         u = summary["unseen_paraphrases"]
         lines.append(f"Unseen paraphrases: {_pct(u['success_rate'])} ({u['successes']}/{u['trials']}).")

@@ -127,6 +127,9 @@ def checkpoint_id(directory: str | Path) -> str:
     return f"{d.name}@{h.hexdigest()[:10]}"
 
 
+PREFIX_MODES = ("rtc", "naive")
+
+
 class PolicyRuntime:
     def __init__(
         self,
@@ -142,7 +145,14 @@ class PolicyRuntime:
         clock: Callable[[], float] = time.monotonic,
         seed: int = 0,
         model_id: str | None = None,
+        prefix_mode: str = "rtc",
     ) -> None:
+        if prefix_mode not in PREFIX_MODES:
+            raise ValueError(f"prefix_mode must be one of {PREFIX_MODES}, got {prefix_mode!r}")
+        #: "rtc": the chunk is sampled conditioned on the committed prefix (training-time RTC);
+        #: "naive": sampled unconditioned and the prefix pasted over its first steps (the no-RTC
+        #: baseline of the ablation: any delay is accepted, the seam shows up as boundary jerk)
+        self.prefix_mode = prefix_mode
         self.device, self.dtype = _pick_device(device, dtype)
         if isinstance(checkpoint, LoadedCheckpoint):
             ck = checkpoint
@@ -245,7 +255,7 @@ class PolicyRuntime:
         """The cheap checks a server runs in its callback before queueing a request."""
         if req.robot_id != self.robot_id:
             raise self.reject("unknown_robot", f"this server serves robot {self.robot_id!r}, not {req.robot_id!r}")
-        if req.delay > self.max_delay:
+        if req.delay > self.max_delay and self.prefix_mode == "rtc":
             raise self.reject(
                 "delay_too_large", f"delay {req.delay} > {self.max_delay}, the largest this checkpoint was trained for"
             )
@@ -305,24 +315,27 @@ class PolicyRuntime:
         batch["proprio_valid"] = torch.from_numpy(valid[None])
         state_t = item["state_t"]
         prefix_rel = to_relative(state_t, req.prefix) if req.delay else np.zeros((0, STATE_DIM))
-        prefix = torch.from_numpy(self.transform.normalize_prefix(req.prefix, state_t))[None] if req.delay else None
+        conditioned = bool(req.delay) and self.prefix_mode == "rtc"
+        prefix = torch.from_numpy(self.transform.normalize_prefix(req.prefix, state_t))[None] if conditioned else None
         t1 = time.perf_counter()
         with self._infer_lock:
             try:
                 out = self.model.sample_actions(
-                    batch, prefix=prefix, delay=req.delay, num_steps=self.num_steps, generator=self._gen
+                    batch, prefix=prefix, delay=req.delay if conditioned else 0, num_steps=self.num_steps,
+                    generator=self._gen,
                 )
             except Exception as e:
                 self.rejects["inference_error"] += 1
                 log.exception("inference failed")
                 raise RequestError("inference_error", f"{type(e).__name__}: {e}") from e
         rel = self.transform.norm_stats.unnormalize_action(out.actions[0].cpu().numpy().astype(np.float64))
-        if req.delay:
+        if conditioned:
             err = float(np.abs(rel[: req.delay] - prefix_rel).max())
             if err > 1e-3:  # the sampler holds the prefix exactly; anything else is a bug upstream
                 self.rejects["inference_error"] += 1
                 raise RequestError("inference_error", f"chunk prefix deviates from the committed prefix by {err}")
-            rel[: req.delay] = prefix_rel  # bit-exact on the wire
+        if req.delay:
+            rel[: req.delay] = prefix_rel  # bit-exact on the wire (naive mode: the seam is after it)
         if not np.all(np.isfinite(rel)):
             self.rejects["inference_error"] += 1
             raise RequestError("inference_error", "non-finite actions")
@@ -366,6 +379,7 @@ class PolicyRuntime:
                 "robot_id": self.robot_id,
                 "cameras": list(self.cameras),
                 "max_delay": self.max_delay,
+                "prefix_mode": self.prefix_mode,
                 "num_steps": self.num_steps,
                 "horizon": self.config.inputs.chunk_horizon,
                 "instruction": self.instruction,

@@ -198,15 +198,25 @@ class ChunkBoundaryJerk:
         self.executed.append(np.asarray(action, dtype=np.float64))
         self.boundary.append(is_first_of_chunk)
 
-    def summary(self, dims: slice | np.ndarray | None = None, dt: float = 1 / 30) -> dict[str, float]:
+    def _split(self, dims: slice | np.ndarray | None, dt: float) -> tuple[np.ndarray, np.ndarray]:
         x = np.stack(self.executed)
         if dims is not None:
             x = x[:, dims]
-        if len(x) < 4:
-            return {"boundary": 0.0, "inside": 0.0, "ratio": 0.0}
         jerk = np.linalg.norm(np.diff(x, n=3, axis=0), axis=1) / dt**3  # jerk[i] spans steps i..i+3
         b = np.array(self.boundary)
-        at_boundary = np.array([b[i + 1 : i + 4].any() for i in range(len(jerk))])
+        at_boundary = np.array([b[i + 1 : i + 4].any() for i in range(len(jerk))], dtype=bool)
+        return jerk, at_boundary
+
+    def summary(self, dims: slice | np.ndarray | None = None, dt: float = 1 / 30) -> dict[str, float]:
+        if len(self.executed) < 4:
+            return {"boundary": 0.0, "inside": 0.0, "ratio": 0.0}
+        jerk, at_boundary = self._split(dims, dt)
         jb = float(jerk[at_boundary].mean()) if at_boundary.any() else 0.0
         ji = float(jerk[~at_boundary].mean()) if (~at_boundary).any() else 0.0
         return {"boundary": jb, "inside": ji, "ratio": jb / ji if ji > 0 else float("inf")}
+
+    def sums(self, dims: slice | np.ndarray | None = None, dt: float = 1 / 30) -> dict[str, float]:
+        """Sums and counts, so that many episodes pool into one boundary/inside ratio."""
+        jerk, at_boundary = self._split(dims, dt)
+        return {"boundary_sum": float(jerk[at_boundary].sum()), "boundary_n": int(at_boundary.sum()),
+                "inside_sum": float(jerk[~at_boundary].sum()), "inside_n": int((~at_boundary).sum())}

@@ -1,0 +1,61 @@
+"""The RTC ablation's measures on the real control path: pauses and chunk-seam jerk.
+
+A chunk source whose chunks continue one smooth path (what a prefix-conditioned policy does) must
+show boundary jerk close to inside jerk; one whose chunks jump after the committed prefix (the
+seam of an unconditioned policy) must show it far above. Both run through the arbiter's RTC
+executor, the controller and the simulator with the deployment delay of 4 steps.
+"""
+
+import numpy as np
+import pytest
+
+from services.evaluation.evaluate import ExecutionTrace
+from services.evaluation.report import Trial, execution
+from services.teleop.policy_drivers import FunctionPolicy
+from services.teleop.stack import RobotStack
+
+pytestmark = pytest.mark.slow
+
+
+def _path_source(seam_jump: float):
+    """Absolute chunks along one slow sinusoid of both wrists; ``seam_jump`` offsets every other chunk."""
+    base: dict[str, np.ndarray] = {}
+    n = {"chunks": 0}
+
+    def fn(step: int, state: np.ndarray, prefix: np.ndarray) -> np.ndarray:
+        if "s" not in base:
+            base["s"] = np.asarray(state, dtype=np.float64).copy()
+        k = step + np.arange(32)
+        chunk = np.repeat(base["s"][None], 32, axis=0)
+        off = 0.03 * np.sin(2 * np.pi * k / 90.0)
+        for o in (0, 24):
+            chunk[:, o + 2] += off  # wrist z in the camera frame
+        n["chunks"] += 1
+        chunk[len(prefix):, [2, 26]] += seam_jump * (n["chunks"] % 2)
+        chunk[: len(prefix)] = prefix
+        return chunk
+
+    return fn
+
+
+def _run(seam_jump: float) -> dict:
+    stack = RobotStack(image_size=None, policy=FunctionPolicy(_path_source(seam_jump), latency_steps=4))
+    trace = ExecutionTrace()
+    stack.run_episode("press_button", 0, driver="policy", max_time=4.0, stop_on_success=False,
+                      on_tick=lambda st, out: trace.on_tick(st.arbiter, out))
+    tr = Trial(task="press_button", category="x", seed=0, success=False, progress=0.0, time_to_success_s=None,
+               reason="timeout", extra={"execution": trace.summary()})
+    return execution([tr])
+
+
+def test_continuous_chunks_have_no_seam_jerk_and_no_pauses():
+    ex = _run(0.0)
+    assert ex["policy_steps"] > 100
+    assert ex["pauses"] == 0
+    assert ex["jerk_ratio"] < 1.5, ex
+
+
+def test_jumping_chunks_show_seam_jerk():
+    ex = _run(0.01)
+    assert ex["pauses"] == 0
+    assert ex["jerk_ratio"] > 3.0, ex
