@@ -328,6 +328,35 @@ class Expert:
             self.hand[side] = h0 + min_jerk(k / n) * (np.asarray(q, dtype=np.float64) - h0)
             yield
 
+    def hand_actual(self, side: str) -> np.ndarray:
+        """The robot hand's joints as the operator sees them."""
+        return np.asarray(self.sim.joint_state().position[_hand_slice(side)], dtype=np.float64).copy()
+
+    def grip(self, side: str, q: np.ndarray, duration: float | None = None, squeeze: float = 0.3) -> Script:
+        """Close toward ``q`` and, finger by finger, stop where the finger meets the object and
+        squeeze a set amount past it: a person closes until they feel the object, then grips. A
+        position-controlled finger that reaches its target pushes with no force, and one sent far
+        past the object curls under it; this gives a firm grip at the contact either way."""
+        h0 = self.hand[side].copy()
+        q = np.asarray(q, dtype=np.float64)
+        d = duration if duration is not None else 1.4 * self.uniform(*self.style.close_time)
+        n = max(1, int(round(d / self.dt)))
+        held: dict[int, float] = {}
+        hist: list[np.ndarray] = []
+        for k in range(1, n + 16):
+            want = h0 + min_jerk(min(k / n, 1.0)) * (q - h0)
+            act = self.hand_actual(side)
+            hist.append(act)
+            if len(hist) > 8 and k > 0.3 * n:
+                moved = act - hist[-9]
+                for j in range(1, 6):
+                    if j not in held and want[j] - act[j] > 0.15 and moved[j] < 0.01:
+                        held[j] = min(float(act[j]) + squeeze, float(q[j]))
+            for j, v in held.items():
+                want[j] = v
+            self.hand[side] = want
+            yield
+
     def wait(self, seconds: float) -> Script:
         for _ in range(max(0, int(round(seconds / self.dt)))):
             yield

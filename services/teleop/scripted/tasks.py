@@ -31,10 +31,66 @@ def lifted(ex: Expert, side: str, name: str, z0: float, dz: float) -> bool:
     return side in ex.touching(name) and ex.pos(name)[2] > z0 + dz
 
 
+def crowding(ex: Expert, name: str, heading: float) -> float:
+    """How much a top grasp of ``name`` along ``heading`` would sweep into its neighbours (m of
+    overlap): the fingertips close beyond the object's far side and the thumb on the near side, so
+    a person grasps a cube next to another one from the free side."""
+    objs = ex.refresh()["objects"]
+    c = ex.pos(name)[:2]
+    d = np.array([np.cos(heading), np.sin(heading)])
+    n = np.array([-d[1], d[0]])
+    r0 = float(max(objs[name]["size"][:2]))
+    pen = 0.0
+    for other, o in objs.items():
+        if other == name:
+            continue
+        q = np.asarray(o["pos"], dtype=np.float64)[:2] - c
+        if float(np.linalg.norm(q)) > 0.25:
+            continue
+        size = o["size"]
+        r = float(max(size[:2])) if len(size) >= 2 else float(size[0])
+        along, lat = float(q @ d), abs(float(q @ n))
+        # the hand's footprint: the open fingertips come down ~11 cm beyond the object's centre, a
+        # palm's width across; the thumb behind it
+        if 0.0 <= along < 0.115 + r:
+            pen += max(0.0, 0.05 + r - lat)
+        elif -(r0 + 0.05 + r) < along < 0.0:
+            pen += max(0.0, 0.04 + r - lat)
+    return pen
+
+
+def free_heading(ex: Expert, side: str, name: str) -> float | None:
+    """The comfortable grasp heading, or a quarter turn (boxes) / a tilt (round objects) from it
+    when the comfortable one would knock a neighbour; None where the default is clear."""
+    size = ex.obj(name)["size"]
+    from services.simulator.kinematics import fold_box_yaw
+
+    if len(size) == 3:
+        h0 = grasp_heading(side, ex.pos(name)[:2], np.pi / 2, fold_box_yaw(yaw_of(ex.quat(name))))
+        alts = (h0 + np.pi / 2, h0 - np.pi / 2)
+    else:
+        h0 = grasp_heading(side, ex.pos(name)[:2]) + float(ex.rng.normal(0.0, ex.style.heading_jitter))
+        alts = (h0 + 0.5, h0 - 0.5, h0 + 1.0, h0 - 1.0)
+    p0 = crowding(ex, name, h0)
+    if p0 <= 0.0:
+        return h0
+    best, cost = h0, p0
+    for h in alts:
+        c = crowding(ex, name, h)
+        if c + 0.002 < cost:
+            G = ex.top_grasp(side, name, heading=h)
+            if ex.reach_error(side, G) < 0.01:
+                best, cost = h, c
+    return best
+
+
 def reachable_grasp(ex: Expert, side: str, name: str, *, pitch: float | None = None, heading: float | None = None,
                     depth: float = 0.0) -> np.ndarray:
     """The top grasp, steeper (fingers pointing more downward) if the arm cannot reach the default:
-    low, far-out targets otherwise bring the forearm down onto the table."""
+    low, far-out targets otherwise bring the forearm down onto the table. The heading avoids
+    sweeping neighbouring objects (:func:`free_heading`)."""
+    if heading is None:
+        heading = free_heading(ex, side, name)
     G = ex.top_grasp(side, name, pitch=pitch, heading=heading, depth=depth)
     if pitch is not None or ex.reach_error(side, G) < 0.004:
         return G
@@ -43,7 +99,7 @@ def reachable_grasp(ex: Expert, side: str, name: str, *, pitch: float | None = N
 
 
 def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int = 3, pitch: float | None = None,
-          heading: float | None = None, depth: float = 0.0, hand: np.ndarray = CLOSED) -> Script:
+          heading: float | None = None, depth: float = 0.0, hand: np.ndarray = CLOSED, feel: bool = False) -> Script:
     """Top grasp and lift; returns True when the object came up with the hand."""
     for _ in range(attempts):
         if ex.time_left() < 3.0:
@@ -56,7 +112,10 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
         yield from ex.move(side, pre, hand=PREGRASP)
         yield from ex.hesitate()
         yield from ex.move(side, G, scale=0.5)
-        yield from ex.hand_to(side, hand)
+        if feel:
+            yield from ex.grip(side, hand)
+        else:
+            yield from ex.hand_to(side, hand)
         yield from ex.wait(0.1)
         up = G.copy()
         up[2, 3] += lift
@@ -114,10 +173,10 @@ def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float 
 
 
 def pick_and_place(ex: Expert, side: str, name: str, goal: Callable[[], np.ndarray], *, hand: np.ndarray = PINCH,
-                   lift: float = 0.1, attempts: int = 3, **place_kw: object) -> Script:
+                   lift: float = 0.1, attempts: int = 3, feel: bool = False, **place_kw: object) -> Script:
     """Grasp, carry and place, re-grasping if the object slips out on the way."""
     for _ in range(attempts):
-        if not (yield from grasp(ex, side, name, lift=lift, hand=hand)):
+        if not (yield from grasp(ex, side, name, lift=lift, hand=hand, feel=feel)):
             return False
         if (yield from place(ex, side, name, goal(), **place_kw)):  # type: ignore[arg-type]
             return True
@@ -569,67 +628,69 @@ def pour_into_bowl(ex: Expert) -> Script:
 
 # ============================================================================ Bimanual
 def handover(ex: Expert) -> Script:
-    """Lift with the giving hand (fingers across the receiver's approach), bring it to the middle,
-    take it palm-up from below with the receiving hand, then let go with the giver."""
+    """Lift with the giving hand (its comfortable top grasp), bring it to the middle, take it
+    palm-up from below with the receiving hand, its fingers across the giver's (so the two grips
+    squeeze different faces), then let go with the giver.
+
+    A top grasp with the giver's fingers pointing at the receiver's side looks tidy but is out of
+    the arm's reach for most objects on its side of the table (measured: 10-20 cm IK error)."""
     roles = ex.info["roles"]
     obj, giver, recv = roles["target"], roles["giver"], roles["receiver"]
     hh = half_height(ex, obj)
-    sgn = -1.0 if giver == "left" else 1.0  # the giver's fingers point toward the receiver's side
+    sgn = -1.0 if giver == "left" else 1.0  # toward the receiver's side
     for _ in range(3):
         if ex.time_left() < 8.0:
             return
-        c = ex.pos(obj)
-        cands = []
-        for h in (np.pi / 2, np.pi / 3, 2 * np.pi / 3):
-            heading = sgn * h
-            if len(ex.obj(obj)["size"]) == 3:
-                yaw = yaw_of(ex.quat(obj))
-                heading = yaw + np.round((heading - yaw) / (np.pi / 2)) * (np.pi / 2)
-            p, R = top_grasp_flange_pose(c, hh, heading)
-            cands.append(ex.flange_to_wrist(make_transform(R, p)))
-        G = ex.most_reachable(giver, cands)
-        pre = G.copy()
-        pre[2, 3] += ex.uniform(*ex.style.approach_height)
-        yield from ex.move(giver, pre, hand=PREGRASP)
-        yield from ex.move(giver, G, scale=0.5)
-        yield from ex.hand_to(giver, CLOSED)
         z0 = float(ex.pos(obj)[2])
-        up = G.copy()
-        up[2, 3] += 0.12
-        yield from ex.move(giver, up, scale=0.6)
-        if lifted(ex, giver, obj, z0, 0.06):
+        if (yield from grasp(ex, giver, obj, lift=0.12, attempts=1)):
             break
-        yield from ex.hand_to(giver, PREGRASP, 0.3)
-        yield from ex.move_by(giver, (0.0, 0.0, 0.05))
     else:
         return
     meet = np.array([ex.uniform(0.46, 0.5), sgn * -0.02, z0 + 0.17])
-    W = ex.robot_wrist(giver)
-    carry = W.copy()
-    carry[:3, 3] += meet - ex.pos(obj)
-    yield from ex.move(giver, carry, scale=0.6)
-    yield from ex.wait(0.3)
-    # receiver: palm up under the object, fingers forward
-    c = ex.pos(obj)
-    cands = []
-    for yaw in (0.0, -sgn * 0.4, sgn * 0.4):
-        f = axis_angle_to_matrix([0.0, 0.0, 1.0], yaw) @ np.array([1.0, 0.0, 0.0])
-        R = hand_frame(f, [0.0, 0.0, -1.0])
-        p = c - R @ np.asarray(rm.grasp_point(hh))
-        cands.append(ex.flange_to_wrist(make_transform(R, p)))
-    Gr = ex.most_reachable(recv, cands)
-    below = Gr.copy()
-    below[2, 3] -= 0.08
-    yield from ex.move(recv, below, hand=PREGRASP)
-    yield from ex.move(recv, Gr, scale=0.4)
-    yield from ex.hand_to(recv, CLOSED)
-    yield from ex.wait(0.2)
-    q = ex.hand[giver].copy()
-    q[2:] = 0.0
-    yield from ex.hand_to(giver, q, 0.4)
-    yield from ex.hand_to(giver, PREGRASP, 0.3)
-    yield from ex.move_by(giver, (0.0, 0.0, 0.08), scale=0.5)
-    yield from hold(ex, 2.0)
+    for _ in range(2):
+        W = ex.robot_wrist(giver)
+        carry = W.copy()
+        carry[:3, 3] += meet - ex.pos(obj)
+        slipped = ex.dropped(giver, obj)
+        if not (yield from ex.move(giver, carry, scale=0.6, abort=slipped)):
+            return
+        yield from ex.wait(0.3)
+        # receiver: palm up under the object, fingers across the giver's fingers
+        c = ex.pos(obj)
+        zg = ex.robot_wrist(giver)[:3, 2]
+        hg = np.array([zg[0], zg[1], 0.0])
+        hg = hg / max(float(np.linalg.norm(hg)), 1e-6)
+        across = np.array([-hg[1], hg[0], 0.0])
+        if float(across[1]) * sgn < 0:  # first try the fingers out toward the receiver's own side
+            across = -across
+        dirs = []
+        for base in (across, -across):
+            for yaw in (0.0, 0.3, -0.3):
+                dirs.append(axis_angle_to_matrix([0.0, 0.0, 1.0], yaw) @ base)
+        for yaw in (0.0, -sgn * 0.4, sgn * 0.4):  # fingers forward (the old way)
+            dirs.append(axis_angle_to_matrix([0.0, 0.0, 1.0], yaw) @ np.array([1.0, 0.0, 0.0]))
+        cands = []
+        for f in dirs:
+            R = hand_frame(f, [0.0, 0.0, -1.0])
+            p = c - R @ np.asarray(rm.grasp_point(hh))
+            cands.append(ex.flange_to_wrist(make_transform(R, p)))
+        Gr = ex.most_reachable(recv, cands)
+        below = Gr.copy()
+        below[2, 3] -= 0.08
+        yield from ex.move(recv, below, hand=PREGRASP)
+        yield from ex.move(recv, Gr, scale=0.4)
+        yield from ex.hand_to(recv, CLOSED)
+        yield from ex.wait(0.2)
+        q = ex.hand[giver].copy()
+        q[2:] = 0.0
+        yield from ex.hand_to(giver, q, 0.4)
+        yield from ex.hand_to(giver, PREGRASP, 0.3)
+        yield from ex.move_by(giver, (0.0, 0.0, 0.08), scale=0.5)
+        yield from ex.wait(0.3)
+        if recv in ex.touching(obj) and giver not in ex.touching(obj) and ex.pos(obj)[2] > z0 + 0.06:
+            yield from hold(ex, 2.0)
+            return
+        return
 
 
 def lift_box(ex: Expert) -> Script:
