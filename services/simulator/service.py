@@ -94,18 +94,20 @@ class SimulatorService(Service):
         dt = self.sim.control_dt
         wall_next = time.monotonic()
         window: deque[tuple[float, float]] = deque(maxlen=400)  # (wall, sim) over ~4 s
-        next_state = next_frame = next_task = 0.0
+        next_state = next_frame = next_task = last_time = 0.0
         while not stop.is_set():
             self._serve_requests(timeout=0.05 if self.paused else 0.0)
             if self.paused:
                 wall_next = time.monotonic()
                 window.clear()
                 continue
+            if self.sim.time + 1e-9 < last_time:  # a reset rewound the clock: publish on the new one at once
+                next_state = next_frame = next_task = 0.0
             self._apply_command()
             t0 = time.perf_counter()
             self.sim.step()
             self.step_ms = 0.98 * self.step_ms + 0.02 * (time.perf_counter() - t0) * 1e3
-            now = self.sim.time
+            now = last_time = self.sim.time
             if now + 1e-9 >= next_state:
                 self._publish_state()
                 next_state = now + self.state_period - 1e-9

@@ -109,3 +109,27 @@ def test_streams_commands_and_bad_input(node, sim_service):
     assert d["mode"] == "realtime" and 0.3 < d["real_time_factor"] < 1.5
     assert d["joint_states"] > 30 and d["frames"] > 5
     assert len(got["state"][-1].position) == NUM_JOINTS
+
+
+def test_streams_resume_at_once_after_a_reset_rewinds_the_clock(node, sim_service):
+    """Episode after episode: a reset sets simulated time back to 0, and joint states, frames and
+    task states must flow on the new clock immediately (not once it catches up with the old one)."""
+    key = sim_service
+    got: dict[str, list] = {"state": [], "task": [], "rgb": []}
+    node.subscribe(node.topics.joint_state, schemas.JointState, got["state"].append)
+    node.subscribe(node.topics.task_state, schemas.TaskState, got["task"].append)
+    node.subscribe_frames(node.topics.camera_rgb("head"), lambda a, m, k: got["rgb"].append(m.sim_time))
+    assert node.rpc(key, "resume").ok
+    time.sleep(2.5)  # let the clock run ahead
+    assert node.rpc(key, "pause").ok
+    reply = node.rpc(key, "reset", {"task": "press_button", "seed": 2}, timeout=20)
+    assert reply.ok, reply.error
+    episode = reply.result["episode_id"]
+    for v in got.values():
+        v.clear()
+    assert node.rpc(key, "resume").ok
+    time.sleep(1.0)
+    tasks = [m for m in got["task"] if m.episode_id == episode]
+    assert len(tasks) >= 3 and tasks[-1].sim_time < 1.5, [m.sim_time for m in got["task"]][-5:]
+    assert len(got["state"]) > 30 and min(m.sim_time for m in got["state"]) < 0.5
+    assert len(got["rgb"]) > 5 and min(got["rgb"]) < 0.5
