@@ -175,16 +175,18 @@ services:
       ready: alive
       ready_timeout_s: 120
 
-  # Writes the policy checkpoint the stack serves, if it is not there yet (an init step).
+  # Puts the trained checkpoint the stack serves in place, if it is not there yet (an init step):
+  # copies the committed models/egosteer-tiny-sim, or, without it, builds it with the recipe that
+  # produced it (scripted demonstrations + post-training; see models/README.md).
   checkpoint:
     <<: *image
     restart: "no"
-    command: ["egosteer", "policy", "init", "--out", "/checkpoints/egosteer-tiny-init", "--if-missing"]
+    command: ["egosteer", "policy", "ensure", "--out", "/checkpoints/egosteer-tiny-sim", "--from", "models/egosteer-tiny-sim"]
     volumes:
       - ./checkpoints:/checkpoints
     x-egosteer:
       oneshot: true
-      ready_timeout_s: 300
+      ready_timeout_s: 3600
 
   policy:
     <<: [*image, *gpu]
@@ -192,7 +194,7 @@ services:
     build:
       context: .
       dockerfile: docker/Dockerfile.gpu
-    command: ["egosteer", "run", "policy", "--set", "checkpoint=/checkpoints/egosteer-tiny-init", "--set", "device=auto"]
+    command: ["egosteer", "run", "policy", "--set", "checkpoint=/checkpoints/egosteer-tiny-sim", "--set", "device=auto"]
     environment:
       <<: *bus-env
     volumes:

@@ -19,6 +19,7 @@ RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL
 COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
+COPY models ./models
 RUN pip install --no-deps -e .
 
 VOLUME ["/data", "/checkpoints"]

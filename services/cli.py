@@ -146,13 +146,24 @@ def up(
 
 @app.command()
 def demo(
-    duration: Annotated[float, typer.Option(help="seconds to keep the stack up after it is ready")] = 8.0,
+    duration: Annotated[float, typer.Option(help="seconds to let the stack run before the episodes")] = 3.0,
     port: Annotated[Optional[int], typer.Option(help="router port (default: a free one)")] = None,
+    episodes: Annotated[Optional[str], typer.Option(help="comma-separated task:seed list (default: the demo's three; '' for none)")] = None,
+    max_episode_s: Annotated[float, typer.Option(help="cut each episode after this many seconds")] = 15.0,
+    rerun: Annotated[Optional[str], typer.Option(help="also write a Rerun recording (.rrd) of cameras, chunks and task state")] = None,
 ) -> None:
-    """The README's main command: bring up the simulated stack, show it working, shut down."""
-    from services.demo import run_demo
+    """The README's main command: bring up the simulated stack, run instructed episodes, shut down."""
+    from services.demo import DEMO_EPISODES, run_demo
 
-    raise typer.Exit(run_demo(duration=duration, port=port))
+    eps = DEMO_EPISODES
+    if episodes is not None:
+        try:
+            eps = tuple((t.split(":")[0].strip(), int(t.split(":")[1]) if ":" in t else 10_000)
+                        for t in episodes.split(",") if t.strip())
+        except ValueError:
+            typer.echo(f"error: --episodes takes task:seed pairs, got {episodes!r}", err=True)
+            raise typer.Exit(2)
+    raise typer.Exit(run_demo(duration=duration, port=port, episodes=eps, max_episode_s=max_episode_s, rerun=rerun))
 
 
 @app.command()

@@ -1,9 +1,17 @@
 """The README's main command (``make demo`` -> ``egosteer demo``).
 
-Brings up the local stack from compose.yaml on a free loopback port, waits until every service
-has announced itself, lets it run, prints what the monitor saw (services alive, topic rates,
-decode errors), and shuts everything down cleanly. Exit 0 only if every service came up and the
-bus carried typed messages from each of them.
+Brings up the local stack from compose.yaml on a free loopback port (router, simulator,
+controller, arbiter, policy server with the trained ``egosteer-tiny-sim`` checkpoint, monitor,
+recorder, curation API and worker), waits until every service has announced itself, then runs a
+few instructed episodes through it in real time (:class:`~services.evaluation.live.LiveEvaluator`:
+reset the seeded scene, send its instruction, let the policy drive, watch the task state), prints
+their outcomes and what the monitor saw (services alive, topic rates incl. cameras and chunks,
+decode errors), and shuts everything down cleanly. ``--rerun FILE.rrd`` also records the cameras,
+chunks and task states for the Rerun viewer.
+
+Exit 0 only if every service came up, the bus carried typed messages from each of them, and every
+episode ran to an outcome (success or not: a tiny CPU-trained policy fails some) with chunks from
+the policy server.
 """
 
 from __future__ import annotations
@@ -16,7 +24,13 @@ from shared.bus.config import BusConfig
 from shared.bus.node import Node
 
 
-def run_demo(duration: float = 8.0, port: int | None = None, say=print) -> int:
+#: (task, seed) of the demo's episodes: tasks the committed checkpoint was trained on, held-out seeds
+DEMO_EPISODES: tuple[tuple[str, int], ...] = (("pick_up_object", 10_000), ("press_button", 10_000), ("lift_box", 10_000))
+
+
+def run_demo(duration: float = 3.0, port: int | None = None, say=print,
+             episodes: tuple[tuple[str, int], ...] = DEMO_EPISODES, max_episode_s: float = 15.0,
+             rerun: str | None = None) -> int:
     stack = make_stack(port=port)
     say(f"[demo] starting {', '.join(stack.services)} on {stack.endpoint}")
     t0 = time.monotonic()
@@ -24,16 +38,30 @@ def run_demo(duration: float = 8.0, port: int | None = None, say=print) -> int:
         stack.start(say)
         node = Node("demo", BusConfig(connect=(stack.endpoint,), robot_id=stack.robot_id))
         try:
-            mon = BusMonitor(node)
-            say(f"[demo] stack ready in {time.monotonic() - t0:.1f}s; running for {duration:.0f}s")
+            logger = None
+            if rerun:
+                from services.monitor.monitor import RerunLogger
+
+                logger = RerunLogger(rerun)
+            mon = BusMonitor(node, on_message=logger)
+            say(f"[demo] stack ready in {time.monotonic() - t0:.1f}s")
             end = time.monotonic() + duration
             while time.monotonic() < end:
                 stack.check()
                 time.sleep(0.2)
+            trials = run_episodes(node, stack, episodes, max_episode_s, say) if episodes else []
             snap = mon.snapshot()
+            if logger is not None:
+                logger.rr.disconnect()  # flushes the .rrd
+                say(f"[demo] Rerun recording: {rerun} (open with `rerun {rerun}`)")
         finally:
             node.close()
         say(render_text(snap, stack_prefix(stack)))
+        broken = [t for t in trials if t.reason == "error" or not t.extra.get("executor", {}).get("chunks")]
+        if broken:
+            for t in broken:
+                say(f"[demo] FAILED episode {t.task} seed {t.seed}: {t.error or 'no chunks from the policy'}")
+            return 1
         expected = {s.service_name for s in stack.services.values() if not s.oneshot}
         alive = {s["service"] for s in snap["services"] if s["alive"]}
         statuses = {t["topic"].split("/")[3] for t in snap["topics"] if "/status/" in t["topic"] and t["count"] > 0}
@@ -53,6 +81,26 @@ def run_demo(duration: float = 8.0, port: int | None = None, say=print) -> int:
     finally:
         stack.stop(say=say)
         say(f"[demo] stopped; logs in {stack.log_dir}")
+
+
+def run_episodes(node, stack, episodes, max_episode_s: float, say=print) -> list:
+    """Instructed episodes through the running stack; prints one line each and a results table."""
+    from services.evaluation.live import LiveConfig, LiveEvaluator
+    from services.evaluation.report import markdown, summarize
+
+    trials = []
+    for task, seed in episodes:
+        ev = LiveEvaluator(node, LiveConfig(tasks=[task], trials=1, seed0=seed, max_time_s=max_episode_s))
+        stack.check()
+        tr = ev.trial(task, seed)
+        ex = tr.extra.get("executor", {})
+        outcome = f"success in {tr.time_to_success_s:.1f}s" if tr.success else f"{tr.reason} (progress {tr.progress:.0%})"
+        say(f"[demo] episode {task} seed {seed}: \"{tr.instruction}\" -> {outcome}; "
+            f"{ex.get('chunks', 0)} chunks, {ex.get('idle_ticks', 0)} pauses, {ex.get('late_chunks', 0)} late"
+            + (f"; error: {tr.error}" if tr.error else ""))
+        trials.append(tr)
+    say(markdown(summarize(trials), title="Instructed episodes (live stack, real time)"))
+    return trials
 
 
 def stack_prefix(stack) -> str:

@@ -27,12 +27,13 @@ class LoopConfig:
     posttrain_steps: int = 3000
     dagger_steps: int = 1000
     batch_size: int = 16
-    image_size: tuple[int, int] = (160, 120)
+    image_size: tuple[int, int] = (96, 72)
     eval_seed0: int = 10_000
     dagger_seed0: int = 20_000
     dagger_weight: float = 5.0
     latency_steps: int = 4
-    train_overrides: dict[str, Any] = field(default_factory=dict)
+    train_overrides: dict[str, Any] = field(default_factory=lambda: dict(TINY_CPU_OVERRIDES))
+    dagger_overrides: dict[str, Any] = field(default_factory=lambda: dict(TINY_CPU_DAGGER_OVERRIDES))
 
 
 def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = print) -> dict[str, Any]:
@@ -84,7 +85,7 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
     datasets = {"demos": demos.shards, **({"dagger": dag.shards} if dag.shards else {})}
     refined = train(recipe_config("dagger", datasets=datasets, checkpoint=str(post.checkpoint), run_dir=str(out / "dagger_train"),
                                   steps=cfg.dagger_steps, batch_size=cfg.batch_size, weights={"dagger": cfg.dagger_weight},
-                                  overrides=cfg.train_overrides))
+                                  overrides=cfg.dagger_overrides))
     timings["dagger_train_s"] = time.perf_counter() - t
 
     say("[loop] 6/6 evaluating the refined policy on the same seeds")
@@ -101,3 +102,62 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
     say(f"[loop] average success {before['average_task_success']:.0%} -> {after['average_task_success']:.0%} "
         f"({result['gain_points']:+.0f} points); total {timings['total_s'] / 60:.1f} min; {out / 'loop.json'}")
     return result
+
+
+#: egosteer-tiny on this CPU (the schedule of services/trainer/recipes/posttrain-tiny.yaml rather than the
+#: paper's 2B post-training rates and 2000-step warm-up), world model off (below), one compute
+#: thread and one loader process: on 2 shared cores a second intra-op thread loses more to
+#: contention than it gains.
+TINY_CPU_OVERRIDES: dict[str, Any] = {
+    "optim.lr": {"backbone": 1e-4, "action_expert": 3e-4, "world_model": 3e-4},
+    "optim.warmup_steps": 50, "optim.backbone_warmup_steps": 50,
+    "model.overrides": {"world_model": {"enabled": False}},
+    "data.buffer_size": 256, "data.window": 16, "data.num_workers": 1, "data.streams": 2,
+    "parallel.cpu_threads": 1,
+}
+
+#: Refinement: half the post-training rates, a short warm-up (services/trainer/recipes/dagger-tiny.yaml).
+TINY_CPU_DAGGER_OVERRIDES: dict[str, Any] = {
+    **{k: v for k, v in TINY_CPU_OVERRIDES.items() if k != "model.overrides"},
+    "optim.lr": {"backbone": 5e-5, "action_expert": 1.5e-4, "world_model": 1.5e-4},
+    "optim.warmup_steps": 20, "optim.backbone_warmup_steps": 20,
+}
+
+#: The recipe of the stack's committed checkpoint (models/egosteer-tiny-sim): tasks, data, steps.
+#: The world model is off: its targets come from a DINOv3 teacher, and offline there is only a
+#: randomly initialised tiny one, whose features teach nothing (see models/README.md).
+SIM_RECIPE: dict[str, Any] = {
+    "tasks": ["pick_up_object", "press_button", "lift_box"],
+    "demos": 40,
+    "steps": 3000,
+    "batch_size": 16,
+    "image_size": (96, 72),
+    "overrides": TINY_CPU_OVERRIDES,
+}
+
+
+def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, recipe: dict[str, Any] | None = None,
+                         say: Callable[[str], None] = print) -> Path:
+    """Collect scripted demonstrations and post-train egosteer-tiny on them; the policy lands in ``out``."""
+    import shutil
+    import tempfile
+
+    from services.teleop.collect import collect
+    from services.trainer import recipe_config, train
+
+    r = {**SIM_RECIPE, **(recipe or {})}
+    out = Path(out)
+    work = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="egosteer-sim-recipe-"))
+    say(f"[recipe] collecting {r['demos']} scripted demonstrations per task: {', '.join(r['tasks'])}")
+    demos = collect(r["tasks"], r["demos"], out_dir=work / "demos", image_size=tuple(r["image_size"]))
+    say(f"[recipe] {json.dumps(demos.by_task())}; post-training for {r['steps']} steps")
+    res = train(recipe_config("posttrain", datasets={"demos": demos.shards}, run_dir=str(work / "posttrain"),
+                              steps=r["steps"], batch_size=r["batch_size"], overrides=r["overrides"]))
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(res.checkpoint, tmp)
+    (tmp / "recipe.json").write_text(json.dumps({k: v for k, v in r.items()}, indent=1, default=list))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out

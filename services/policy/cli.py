@@ -40,6 +40,50 @@ def init(
 
 
 @app.command()
+def ensure(
+    out: Annotated[Path, typer.Option(help="checkpoint directory the stack serves")],
+    source: Annotated[Path, typer.Option("--from", help="a committed checkpoint to copy when present")] = Path("models/egosteer-tiny-sim"),
+    build: Annotated[bool, typer.Option(help="if neither exists, build it with the sim recipe (collect + post-train)")] = True,
+) -> None:
+    """Make sure ``out`` holds the stack's trained checkpoint: keep it, copy ``--from``, or build it.
+
+    The build runs the same recipe that produced the committed checkpoint
+    (:func:`services.evaluation.loop.build_sim_checkpoint`, see models/README.md), so a clean clone
+    without the committed files still ends with a trained policy, only later.
+    """
+    import shutil
+
+    from services.policy.model.checkpoint import CheckpointError, read_config
+
+    if (out / "config.json").is_file():
+        try:
+            read_config(out)
+            typer.echo(f"{out} already holds a checkpoint; leaving it")
+            return
+        except CheckpointError as e:
+            typer.echo(f"{out} holds an unreadable checkpoint ({e}); replacing it", err=True)
+            shutil.rmtree(out)
+    if (source / "config.json").is_file():
+        read_config(source)
+        tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(source, tmp)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+        typer.echo(f"copied {source} -> {out}")
+        return
+    if not build:
+        typer.echo(f"no checkpoint at {out} or {source}, and --no-build", err=True)
+        raise typer.Exit(2)
+    from services.evaluation.loop import build_sim_checkpoint
+
+    typer.echo(f"no checkpoint at {out} or {source}: building it with the sim recipe (see models/README.md)")
+    d = build_sim_checkpoint(out)
+    typer.echo(f"wrote {d}")
+
+
+@app.command()
 def info(checkpoint: Annotated[Path, typer.Argument(help="checkpoint directory")]) -> None:
     """Config name, sizes, trained delay and metadata of a checkpoint (reads no weights)."""
     from services.policy.model.checkpoint import CheckpointError, read_config
