@@ -59,29 +59,32 @@ def crowding(ex: Expert, name: str, heading: float) -> float:
     return pen
 
 
-def free_heading(ex: Expert, side: str, name: str) -> float | None:
-    """The comfortable grasp heading, or a quarter turn (boxes) / a tilt (round objects) from it
-    when the comfortable one would knock a neighbour; None where the default is clear."""
+def free_heading(ex: Expert, side: str, name: str) -> float:
+    """The grasp heading: the comfortable one, unless it would knock a neighbour (then a quarter
+    turn for boxes, a tilt for round objects) or the arm cannot reach it."""
     size = ex.obj(name)["size"]
     from services.simulator.kinematics import fold_box_yaw
 
+    c = ex.pos(name)[:2]
     if len(size) == 3:
-        h0 = grasp_heading(side, ex.pos(name)[:2], np.pi / 2, fold_box_yaw(yaw_of(ex.quat(name))))
-        alts = (h0 + np.pi / 2, h0 - np.pi / 2)
+        hq = grasp_heading(side, c, np.pi / 2, fold_box_yaw(yaw_of(ex.quat(name))))
+        cands = [hq, hq + np.pi / 2, hq - np.pi / 2]
+        if max(size[0], size[1]) > 1.15 * min(size[0], size[1]):
+            # an oblong block: squeeze across its short side first (the pads close along the
+            # heading; across the long side the thumb barely reaches round it)
+            R = ex.rot(name)
+            short = R[:, 0] if size[0] < size[1] else R[:, 1]
+            hs = grasp_heading(side, c, np.pi, float(np.arctan2(short[1], short[0])))
+            cands = [hs] + [h for h in cands if abs((h - hs + np.pi) % (2 * np.pi) - np.pi) > 0.3]
     else:
-        h0 = grasp_heading(side, ex.pos(name)[:2]) + float(ex.rng.normal(0.0, ex.style.heading_jitter))
-        alts = (h0 + 0.5, h0 - 0.5, h0 + 1.0, h0 - 1.0)
-    p0 = crowding(ex, name, h0)
-    if p0 <= 0.0:
-        return h0
-    best, cost = h0, p0
-    for h in alts:
-        c = crowding(ex, name, h)
-        if c + 0.002 < cost:
-            G = ex.top_grasp(side, name, heading=h)
-            if ex.reach_error(side, G) < 0.01:
-                best, cost = h, c
-    return best
+        h0 = grasp_heading(side, c) + float(ex.rng.normal(0.0, ex.style.heading_jitter))
+        cands = [h0, h0 + 0.5, h0 - 0.5, h0 + 1.0, h0 - 1.0]
+    crowd = [crowding(ex, name, h) for h in cands]
+    least = min(crowd)
+    for h, cr in zip(cands, crowd):
+        if cr <= least + 0.002 and ex.reach_error(side, ex.top_grasp(side, name, heading=h)) < 0.01:
+            return h
+    return cands[0]
 
 
 def reachable_grasp(ex: Expert, side: str, name: str, *, pitch: float | None = None, heading: float | None = None,
@@ -411,32 +414,44 @@ def close_laptop(ex: Expert) -> Script:
     phi0 = float(g["angle"])
     phi_end = ex.uniform(0.25, 0.4)
 
-    def hand_at(side: str, phi: float, reach: float, gap: float) -> np.ndarray:
+    def hand_at(side: str, phi: float, reach: float, gap: float, turn: float = 0.0) -> np.ndarray:
         mid = tip_offset(ex, side, OPEN, 2)
         along = -np.cos(phi) * ax + np.sin(phi) * az  # hinge -> top edge
         normal = np.sin(phi) * ax + np.cos(phi) * az  # the lid's outer face
-        R = hand_frame(-along, normal)  # fingers toward the hinge, palm on the outer face
+        # fingers toward the hinge (turned about the face normal by ``turn``), palm on the outer face
+        f = axis_angle_to_matrix(normal, turn) @ -along
+        R = hand_frame(f, normal)
         tip = hinge + along * reach + normal * (0.0095 + gap)
         return make_transform(R, tip - R @ mid)
 
+    # a lid open past upright is reached over its top: the arm cannot get the hand far behind it
+    # with the fingers straight down, so the hand may also lie turned across the lid near the top
     best = None
     for side in ("left", "right"):
-        for reach in (0.5 * L, 0.35 * L, 0.65 * L):
-            e = ex.reach_error(side, hand_at(side, phi0, reach, 0.01)) + ex.reach_error(side, hand_at(side, phi_end, reach, 0.0))
-            if best is None or e < best[0]:
-                best = (e, side, reach)
+        for turn in (0.0, 0.5, -0.5, 1.0, -1.0, 1.5, -1.5):
+            for reach in (0.5 * L, 0.35 * L, 0.65 * L, 0.8 * L):
+                e = (ex.reach_error(side, hand_at(side, phi0, reach, 0.01, turn))
+                     + ex.reach_error(side, hand_at(side, phi_end, reach, 0.0, turn)))
+                if phi0 > np.pi / 2 + 0.1:
+                    e += ex.reach_error(side, hand_at(side, np.pi / 2, reach, 0.0, turn))
+                if best is None or e < best[0]:
+                    best = (e, side, reach, turn)
+            if best is not None and best[0] < 0.01:
+                break
+        if best is not None and best[0] < 0.01:
+            break
     assert best is not None
-    _, side, reach = best
+    _, side, reach, turn = best
     yield from park(ex, other(side))
-    start = hand_at(side, phi0, reach, 0.012)
-    high = start.copy()
-    high[2, 3] += 0.12
-    high[:3, 3] += (np.sin(phi0) * ax + np.cos(phi0) * az) * 0.03
+    start = hand_at(side, phi0, reach, 0.012, turn)
+    high = start.copy()  # above and behind the contact, but not so high that the arm cannot get there
+    high[2, 3] += 0.06
+    high[:3, 3] += (np.sin(phi0) * ax + np.cos(phi0) * az) * 0.04
     yield from ex.move(side, high, hand=OPEN)
     yield from ex.hesitate()
     yield from ex.move(side, start, scale=0.5)
     for phi in np.linspace(phi0, phi_end, 16):
-        yield from ex.move(side, hand_at(side, float(phi), reach, -0.003), duration=0.16)
+        yield from ex.move(side, hand_at(side, float(phi), reach, -0.003, turn), duration=0.16)
     yield from ex.wait(0.2)
     yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
     yield from ex.until(lambda: float(ex.refresh()["goal"]["angle"]) < 0.1, 1.5)
