@@ -336,13 +336,28 @@ def push_to_target(ex: Expert) -> Script:
         tip_z = TABLE_Z + 0.012 + ex.uniform(0.0, 0.004)
         p_tip = np.array([b[0] - d[0] * (reach + 0.02), b[1] - d[1] * (reach + 0.02), tip_z])
         mid = tip_offset(ex, side, OPEN, 2)  # the middle fingertip: the centre of the pushing edge
-        cands = []
-        for tilt in (0.0, 0.4, -0.4, -0.8, 0.8):  # fingers down, leaning along or against the push (raking)
-            for sgn in (1.0, -1.0):  # palm or back of the hand does the pushing
-                f = np.array([d[0] * np.sin(tilt), d[1] * np.sin(tilt), -np.cos(tilt)])
-                R = hand_frame(f, -sgn * d3)
-                cands.append(make_transform(R, p_tip - R @ mid))
-        W = ex.most_reachable(side, cands)
+        travel = d3 * (dist + 0.02)
+        best = None
+        # fingers down, leaning along or against the push (raking) and sideways; palm or back of
+        # the hand does the pushing. Judged at both ends of the stroke: a stroke that starts within
+        # reach can end outside it (the block then stops short, measured)
+        for lean in (0.0, 0.5, -0.5):
+            for tilt in (0.0, 0.4, -0.4, -0.8, 0.8):
+                for sgn in (1.0, -1.0):
+                    f = np.array([d[0] * np.sin(tilt), d[1] * np.sin(tilt), -np.cos(tilt)])
+                    f = axis_angle_to_matrix(d3, lean) @ f
+                    R = hand_frame(f, -sgn * d3)
+                    C = make_transform(R, p_tip - R @ mid)
+                    E = C.copy()
+                    E[:3, 3] += travel
+                    e = ex.reach_error(side, C) + ex.reach_error(side, E) + 0.002 * abs(lean)
+                    if best is None or e < best[0]:
+                        best = (e, C)
+                if best[0] < 0.004:
+                    break
+            if best[0] < 0.004:
+                break
+        W = best[1]
         above = W.copy()
         above[2, 3] += 0.08
         yield from ex.move(side, above, hand=OPEN)
