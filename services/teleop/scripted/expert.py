@@ -280,11 +280,14 @@ class Expert:
             yield
 
     def servo_position(self, side: str, name: str, p_goal: np.ndarray, seconds: float, gain: float = 0.2,
-                       every: int = 3, tol: float = 0.002) -> Script:
+                       every: int = 3, tol: float = 0.002, abort: Callable[[], bool] | None = None) -> Script:
         """Move the hand so the held object's centre comes to ``p_goal`` (orientation kept), watching
-        the object: it may sit in the hand differently than when it was grasped."""
+        the object: it may sit in the hand differently than when it was grasped. Stops where it is
+        if ``abort()`` (the object fell out: following it down would be nonsense)."""
         n = max(1, int(round(seconds / self.dt)))
         for k in range(n):
+            if abort is not None and abort():
+                return
             if k % every == 0:
                 err = np.asarray(p_goal) - self.pos(name)
                 if np.linalg.norm(err) < tol:

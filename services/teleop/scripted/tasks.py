@@ -69,18 +69,13 @@ def free_heading(ex: Expert, side: str, name: str) -> float:
     if len(size) == 3:
         hq = grasp_heading(side, c, np.pi / 2, fold_box_yaw(yaw_of(ex.quat(name))))
         cands = [hq, hq + np.pi / 2, hq - np.pi / 2]
-        if max(size[0], size[1]) > 1.15 * min(size[0], size[1]):
-            # an oblong block: squeeze across its short side first (the pads close along the
-            # heading; across the long side the thumb barely reaches round it)
-            R = ex.rot(name)
-            short = R[:, 0] if size[0] < size[1] else R[:, 1]
-            hs = grasp_heading(side, c, np.pi, float(np.arctan2(short[1], short[0])))
-            cands = [hs] + [h for h in cands if abs((h - hs + np.pi) % (2 * np.pi) - np.pi) > 0.3]
     else:
         h0 = grasp_heading(side, c) + float(ex.rng.normal(0.0, ex.style.heading_jitter))
         cands = [h0, h0 + 0.5, h0 - 0.5, h0 + 1.0, h0 - 1.0]
     crowd = [crowding(ex, name, h) for h in cands]
     least = min(crowd)
+    if crowd[0] <= least + 0.002:
+        return cands[0]  # (a steeper pitch is the answer to reach: reachable_grasp)
     for h, cr in zip(cands, crowd):
         if cr <= least + 0.002 and ex.reach_error(side, ex.top_grasp(side, name, heading=h)) < 0.01:
             return h
@@ -132,7 +127,8 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
 
 
 def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float = 0.08, release: np.ndarray = PREGRASP,
-          descend_scale: float = 0.4, retreat: float = 0.1, upright: bool = True, roll: bool = False) -> Script:
+          descend_scale: float = 0.4, retreat: float = 0.1, upright: bool = True, roll: bool = False,
+          drop_tol: float | None = None) -> Script:
     """Carry the held object so its centre is at ``p_goal`` (turned upright), release, retreat up.
 
     ``roll`` (balls): loosen the grip, then lift away while the hand opens, so the fingers leave the
@@ -152,13 +148,17 @@ def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float 
     if not (yield from ex.move(side, hover, scale=0.8, abort=slipped)):
         return False
     yield from ex.hesitate()
-    yield from ex.servo_position(side, name, p_goal + [0.0, 0.0, above], 0.8)  # line it up by eye
-    if slipped():
+    yield from ex.servo_position(side, name, p_goal + [0.0, 0.0, above], 0.8, abort=slipped)  # line it up by eye
+    if slipped() or side not in ex.touching(name):
         return False
-    R = ex.wrist[side][:3, :3]
-    down = ex.wrist_for_object(side, name, p_goal, R)
-    if not (yield from ex.move(side, down, scale=descend_scale, abort=slipped)):
-        return False
+    # over a container's opening a person lets go as soon as the object is over it, rather than
+    # reaching lower (low over a far container is where the arm runs out of reach, measured)
+    dropping = drop_tol is not None and float(np.linalg.norm((ex.pos(name) - p_goal)[:2])) <= drop_tol
+    if not dropping:
+        R = ex.wrist[side][:3, :3]
+        down = ex.wrist_for_object(side, name, p_goal, R)
+        if not (yield from ex.move(side, down, scale=descend_scale, abort=slipped)):
+            return False
     yield from ex.wait(0.1)
     if roll:
         loose = release.copy()
@@ -176,10 +176,11 @@ def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float 
 
 
 def pick_and_place(ex: Expert, side: str, name: str, goal: Callable[[], np.ndarray], *, hand: np.ndarray = PINCH,
-                   lift: float = 0.1, attempts: int = 3, feel: bool = False, **place_kw: object) -> Script:
+                   lift: float = 0.1, attempts: int = 3, feel: bool = False, depth: float = 0.0,
+                   **place_kw: object) -> Script:
     """Grasp, carry and place, re-grasping if the object slips out on the way."""
     for _ in range(attempts):
-        if not (yield from grasp(ex, side, name, lift=lift, hand=hand, feel=feel)):
+        if not (yield from grasp(ex, side, name, lift=lift, hand=hand, feel=feel, depth=depth)):
             return False
         if (yield from place(ex, side, name, goal(), **place_kw)):  # type: ignore[arg-type]
             return True
@@ -264,8 +265,9 @@ def ball_in_bucket(ex: Expert) -> Script:
     target = ex.info["roles"]["target"]
     side = task_side(ex, target)
     yield from park(ex, other(side))
+    tol = float(ex.refresh()["goal"]["inner_radius"]) - half_height(ex, target) - 0.008
     if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.015), hand=CLOSED, lift=0.15, above=0.06,
-                                  retreat=0.08)):
+                                  retreat=0.08, drop_tol=tol)):
         yield from hold(ex, 1.5)
 
 
