@@ -76,3 +76,33 @@ def loop_command(
     except EvalError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
+
+
+def ablate_rtc_command(
+    rtc_checkpoint: Annotated[Path, typer.Option(help="checkpoint post-trained with training-time RTC (d ~ U{0..5})")],
+    no_rtc_checkpoint: Annotated[Path, typer.Option(help="the same recipe trained with d = 0 only")],
+    tasks: Annotated[str, typer.Option(help="comma-separated task names")],
+    trials: Annotated[int, typer.Option(help="trials per task")] = 20,
+    seed0: Annotated[int, typer.Option(help="first seed")] = 10_000,
+    latency_steps: Annotated[int, typer.Option(help="deployment delay in action steps")] = 4,
+    out: Annotated[Path, typer.Option(help="results directory")] = Path("runs/ablate-rtc"),
+    width: Annotated[int, typer.Option()] = 96,
+    height: Annotated[int, typer.Option()] = 72,
+) -> None:
+    """RTC on vs off at the deployment delay: success, execution pauses, chunk-seam vs inside-chunk jerk."""
+    from rich.console import Console
+
+    from services.evaluation.ablation import Variant, markdown, run_ablation
+    from services.evaluation.evaluate import EvalError
+
+    names = [t.strip() for t in tasks.split(",") if t.strip()]
+    console = Console()
+    variants = [Variant("rtc", rtc_checkpoint, "rtc"), Variant("no-rtc", no_rtc_checkpoint, "naive")]
+    try:
+        res = run_ablation(variants, names, trials, out, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
+                           progress=lambda v, tr: console.print(f"{v}: {tr.task} seed {tr.seed}: {tr.reason}"))
+    except EvalError as e:
+        console.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    console.print(markdown(res))
+    console.print(f"wrote {out / 'ablation.md'} and {out / 'ablation.json'}")

@@ -123,40 +123,58 @@ TINY_CPU_DAGGER_OVERRIDES: dict[str, Any] = {
     "optim.warmup_steps": 20, "optim.backbone_warmup_steps": 20,
 }
 
-#: The recipe of the stack's committed checkpoint (models/egosteer-tiny-sim): tasks, data, steps.
-#: The world model is off: its targets come from a DINOv3 teacher, and offline there is only a
-#: randomly initialised tiny one, whose features teach nothing (see models/README.md).
+#: The recipe of the stack's committed checkpoint (models/egosteer-tiny-sim): tasks, data, schedule.
+#: Training reads services/trainer/recipes/posttrain-tiny.yaml with these settings on top. The world
+#: model is off: its targets come from a DINOv3 teacher, and offline there is only a randomly
+#: initialised tiny one whose features teach nothing; its share of the step goes to a wider action
+#: expert (128 wide instead of 64: the 64-wide expert's chunks stayed rough, see models/README.md).
 SIM_RECIPE: dict[str, Any] = {
-    "tasks": ["pick_up_object", "press_button", "lift_box"],
-    "demos": 40,
-    "steps": 3000,
-    "batch_size": 16,
+    "tasks": ["pick_up_object", "press_button", "lift_box", "open_drawer", "handover", "stack_cubes"],
+    "demos": 50,
     "image_size": (96, 72),
-    "overrides": TINY_CPU_OVERRIDES,
+    "config": "services/trainer/recipes/posttrain-tiny.yaml",
+    "set": {
+        "optim.steps": 3000, "optim.batch_size": 16, "checkpoint.every": 500,
+        "parallel.cpu_threads": 1, "data.num_workers": 1,
+        "model.overrides": {"world_model": {"enabled": False},
+                            "action_expert": {"hidden_size": 128, "intermediate_size": 256, "num_heads": 4}},
+    },
 }
 
 
 def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, recipe: dict[str, Any] | None = None,
-                         say: Callable[[str], None] = print) -> Path:
-    """Collect scripted demonstrations and post-train egosteer-tiny on them; the policy lands in ``out``."""
+                         demos_glob: str | None = None, say: Callable[[str], None] = print) -> Path:
+    """Collect scripted demonstrations (or use ``demos_glob``), post-train egosteer-tiny; the policy lands in ``out``."""
+    import glob
     import shutil
     import tempfile
 
-    from services.teleop.collect import collect
-    from services.trainer import recipe_config, train
+    from services.trainer import train
+    from services.trainer.config import load_config
 
     r = {**SIM_RECIPE, **(recipe or {})}
     out = Path(out)
     work = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="egosteer-sim-recipe-"))
-    say(f"[recipe] collecting {r['demos']} scripted demonstrations per task: {', '.join(r['tasks'])}")
-    demos = collect(r["tasks"], r["demos"], out_dir=work / "demos", image_size=tuple(r["image_size"]))
-    say(f"[recipe] {json.dumps(demos.by_task())}; post-training for {r['steps']} steps")
-    res = train(recipe_config("posttrain", datasets={"demos": demos.shards}, run_dir=str(work / "posttrain"),
-                              steps=r["steps"], batch_size=r["batch_size"], overrides=r["overrides"]))
+    if demos_glob:
+        shards = sorted(glob.glob(demos_glob))
+        if not shards:
+            raise FileNotFoundError(f"no shards match {demos_glob}")
+        say(f"[recipe] using {len(shards)} demonstration shards from {demos_glob}")
+    else:
+        from services.teleop.collect import collect
+
+        say(f"[recipe] collecting {r['demos']} scripted demonstrations per task: {', '.join(r['tasks'])}")
+        demos = collect(r["tasks"], r["demos"], out_dir=work / "demos", image_size=tuple(r["image_size"]))
+        shards = demos.shards
+        say(f"[recipe] {json.dumps(demos.by_task())}")
+    cfg = load_config(r["config"], overrides={**r["set"], "run_dir": str(work / "posttrain"),
+                                              "data.datasets": [{"name": "robot", "shards": list(shards), "weight": 1}]})
+    say(f"[recipe] post-training for {cfg.optim.steps} steps in {work / 'posttrain'}")
+    res = train(cfg)
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(res.checkpoint, tmp)
-    (tmp / "recipe.json").write_text(json.dumps({k: v for k, v in r.items()}, indent=1, default=list))
+    (tmp / "recipe.json").write_text(json.dumps({**r, "demo_shards": [Path(x).name for x in shards]}, indent=1, default=list))
     if out.exists():
         shutil.rmtree(out)
     tmp.rename(out)

@@ -83,6 +83,18 @@ def ensure(
     typer.echo(f"wrote {d}")
 
 
+@app.command("build-sim")
+def build_sim(
+    out: Annotated[Path, typer.Option(help="where the trained policy checkpoint goes")] = Path("models/egosteer-tiny-sim"),
+    work: Annotated[Optional[Path], typer.Option(help="demonstrations and the training run (default: a temp dir)")] = None,
+    demos: Annotated[Optional[str], typer.Option(help="use these demonstration shards (glob) instead of collecting")] = None,
+) -> None:
+    """The stack's checkpoint from scratch: scripted demonstrations -> post-trained egosteer-tiny."""
+    from services.evaluation.loop import build_sim_checkpoint
+
+    typer.echo(f"wrote {build_sim_checkpoint(out, work, demos_glob=demos)}")
+
+
 @app.command()
 def info(checkpoint: Annotated[Path, typer.Argument(help="checkpoint directory")]) -> None:
     """Config name, sizes, trained delay and metadata of a checkpoint (reads no weights)."""

@@ -59,3 +59,30 @@ def test_jumping_chunks_show_seam_jerk():
     ex = _run(0.01)
     assert ex["pauses"] == 0
     assert ex["jerk_ratio"] > 3.0, ex
+
+
+def test_ablation_runs_both_variants_on_the_same_seeds(tmp_path):
+    """RTC on (a d ~ U{0..5} checkpoint, conditioned chunks) vs off (a d = 0 checkpoint, naive seam)."""
+    import json
+
+    from services.evaluation.ablation import Variant, run_ablation
+    from services.evaluation.evaluate import EvalError
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+
+    cks = {}
+    for name, d in (("rtc", 5), ("no_rtc", 0)):
+        cfg = get_config("egosteer-tiny")
+        cfg.flow.train_max_delay = d
+        cks[name] = save_checkpoint(tmp_path / name, build_model(cfg, seed=0), default_transform(cfg), metadata={"step": 0})
+    with pytest.raises(EvalError, match="trained for delays up to 0"):
+        run_ablation([Variant("bad", cks["no_rtc"], "rtc")], ["press_button"], 1, tmp_path / "bad", max_time_s=1.0)
+    res = run_ablation([Variant("rtc", cks["rtc"], "rtc"), Variant("no-rtc", cks["no_rtc"], "naive")], ["press_button"], 1,
+                       tmp_path / "out", max_time_s=2.0)
+    rows = res["variants"]
+    assert set(rows) == {"rtc", "no-rtc"}
+    for r in rows.values():
+        assert r["policy_steps"] > 40 and r["pauses"] == 0 and r["jerk_inside"] > 0
+    assert json.loads((tmp_path / "out" / "ablation.json").read_text())["delay"] == 4
+    assert "| no-rtc | naive |" in (tmp_path / "out" / "ablation.md").read_text()
+    for v in ("rtc", "no-rtc"):
+        assert (tmp_path / "out" / v / "results.json").is_file()
