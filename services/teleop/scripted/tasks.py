@@ -286,18 +286,36 @@ def stack_cubes(ex: Expert) -> Script:
 
 def pack_two_objects(ex: Expert) -> Script:
     targets = list(ex.info["roles"]["targets"])
-    # the left target goes into the box's left half with the left hand, the right one likewise
+
+    def box_frame() -> tuple[np.ndarray, np.ndarray, dict]:
+        g = ex.refresh()["goal"]
+        R = ex.rot("box")
+        y_box = R[:, 1] if R[1, 1] >= 0 else -R[:, 1]  # the box axis that points left (+y world)
+        return ex.pos("box"), y_box, g
+
+    def inside(name: str) -> bool:
+        c, _, g = box_frame()
+        rel = ex.rot("box").T @ (ex.pos(name) - c)
+        hx, hy = (float(v) for v in g["inner_half"])
+        return abs(rel[0]) < hx - 0.005 and abs(rel[1]) < hy - 0.005 and ex.pos(name)[2] < float(g["rim_z"])
+
+    # the left target goes into the box's left half with the left hand, the right one likewise; one
+    # already in the box is left alone (after a retry too: a person does not take it out again)
     order = sorted(targets, key=lambda n: -ex.pos(n)[1])
     for k, name in enumerate(order):
         side = "left" if k == 0 else "right"
+        if inside(name):
+            continue
+        mate = order[1 - k]
 
-        def goal(side: str = side, name: str = name) -> np.ndarray:
-            g = ex.refresh()["goal"]
-            R = ex.rot("box")
+        def goal(side: str = side, name: str = name, mate: str = mate) -> np.ndarray:
+            c, y_box, g = box_frame()
             hy = float(g["inner_half"][1])
-            y_box = R[:, 1] if R[1, 1] >= 0 else -R[:, 1]  # the box axis that points left (+y world)
-            c = ex.pos("box") + (0.45 if side == "left" else -0.45) * hy * y_box
-            return np.array([c[0], c[1], float(g["rim_z"]) + half_height(ex, name) + 0.012])
+            s = 1.0 if side == "left" else -1.0
+            if inside(mate):  # the free half, away from what is already in the box
+                s = -1.0 if float(np.dot(ex.pos(mate) - c, y_box)) > 0 else 1.0
+            p = c + s * 0.45 * hy * y_box
+            return np.array([p[0], p[1], float(g["rim_z"]) + half_height(ex, name) + 0.012])
 
         yield from pick_and_place(ex, side, name, goal, hand=CLOSED, lift=0.12, above=0.05)
         yield from park(ex, side, dx=-0.04, dy=0.08)
@@ -325,12 +343,21 @@ def push_to_target(ex: Expert) -> Script:
     block, zone = roles["target"], roles["goal_zone"]
     side = task_side(ex, block)
     yield from park(ex, other(side))
+    yield from push_object(ex, side, block, lambda: ex.pos(zone)[:2])
+    yield from hold(ex, 1.0)
+
+
+def push_object(ex: Expert, side: str, block: str, to: Callable[[], np.ndarray], tries: int = 3, tol: float = 0.015,
+                done: Callable[[], bool] | None = None) -> Script:
+    """Push ``block`` along the table until its centre is within ``tol`` of ``to()`` (xy)."""
     half = ex.obj(block)["size"]
-    for _ in range(3):
-        b, z = ex.pos(block), ex.pos(zone)
+    for _ in range(tries):
+        if done is not None and done():
+            break
+        b, z = ex.pos(block), np.asarray(to(), dtype=np.float64)
         d = z[:2] - b[:2]
         dist = float(np.linalg.norm(d))
-        if dist < 0.015:
+        if dist < tol:
             break
         d /= dist
         d3 = np.array([d[0], d[1], 0.0])
@@ -376,7 +403,6 @@ def push_to_target(ex: Expert) -> Script:
         back[2, 3] += 0.08
         yield from ex.move(side, back, scale=0.6)
         yield from ex.wait(0.3)
-    yield from hold(ex, 1.0)
 
 
 def press_button(ex: Expert) -> Script:
@@ -766,41 +792,36 @@ def lift_box(ex: Expert) -> Script:
 
 # ============================================================================ Contact-rich
 def wipe_stain(ex: Expert) -> Script:
-    """Pick up the sponge, lay it flat on the stain and scrub over every dirty cell."""
+    """Slide the sponge flat over the stain with the flat of the fingers behind it, then over what
+    is left of it.
+
+    The sponge (9 x 6 cm) covers most of the 10 x 7.5 cm stain at once and wipes wherever it slides
+    on the table; held in a pinch it slips while pressing (measured: 4/50), pushed it stays flat."""
     side = task_side(ex, "sponge")
     yield from park(ex, other(side))
-    Rs = ex.rot("sponge")
-    yaw_short = float(np.arctan2(Rs[1, 1], Rs[0, 1]))  # squeeze across the sponge's short side
-    heading = grasp_heading(side, ex.pos("sponge")[:2], np.pi, yaw_short)
-    ok = yield from grasp(ex, side, "sponge", lift=0.06, hand=PINCH, heading=heading)
-    if not ok:
-        return
-    hh = float(ex.obj("sponge")["size"][2])
-    for _ in range(4):
+
+    def left() -> list[np.ndarray]:
+        return [np.asarray(c, dtype=np.float64) for c in ex.refresh()["goal"]["dirty_cells"]]
+
+    def done() -> bool:
         g = ex.refresh()["goal"]
-        cells = [np.asarray(c, dtype=np.float64) for c in g["dirty_cells"]]
-        if not cells or g["clean_fraction"] >= g["needed"] or ex.time_left() < 2.0:
+        return g["clean_fraction"] >= g["needed"] or ex.time_left() < 3.0
+
+    centre = np.asarray(ex.refresh()["goal"]["stain_center"], dtype=np.float64)[:2]
+    yield from push_object(ex, side, "sponge", lambda: centre, tries=3, tol=0.012, done=done)
+    for _ in range(4):
+        if done():
             break
-        # keep the grasp's pitch: the sponge only needs to lie within 30 deg of flat, and levelling
-        # it would bring the forearm down to the table
-        R = ex.face_toward(side, ex.robot_wrist(side)[:3, :3], ex.refresh()["goal"]["stain_center"], blend=0.5)
-        here = ex.pos("sponge")
-        order = []
-        pool = list(cells)
-        while pool:
-            k = int(np.argmin([np.linalg.norm(p[:2] - here[:2]) for p in pool]))
-            here = pool.pop(k)
-            order.append(here)
-        first = order[0].copy()
-        first[2] = TABLE_Z + hh - 0.003  # press a little into the table
-        above = ex.wrist_for_object(side, "sponge", first + [0.0, 0.0, 0.04], R)
-        yield from ex.move(side, above, scale=0.7)
-        yield from ex.move(side, ex.wrist_for_object(side, "sponge", first, R), scale=0.4)
-        for p in order[1:]:
-            q = p.copy()
-            q[2] = TABLE_Z + hh - 0.003
-            yield from ex.move(side, ex.wrist_for_object(side, "sponge", q, R), scale=0.35)
-    yield from ex.move_by(side, (0.0, 0.0, 0.05), scale=0.6)
+        cells = left()
+        if not cells:
+            break
+        # over the cells still dirty: past their middle, so the sponge's edge sweeps them
+        here = ex.pos("sponge")[:2]
+        mid = np.mean([c[:2] for c in cells], axis=0)
+        d = mid - here
+        n = float(np.linalg.norm(d))
+        target = mid + (d / n * 0.015 if n > 1e-6 else 0.0)
+        yield from push_object(ex, side, "sponge", lambda t=target: t, tries=1, tol=0.008, done=done)
     yield from hold(ex, 1.0)
 
 
@@ -823,16 +844,22 @@ def insert_peg(ex: Expert) -> Script:
         # the peg's most vertical axis up, its faces turned onto the hole's (a quarter turn is alike)
         R_off = ex.held_offset(side, "peg")[:3, :3]
         k = int(np.argmax(np.abs(Rp[2])))
+        top = hole + [0.0, 0.0, ph + 0.025]
+        off = ex.held_offset(side, "peg")
         best, err = None, np.inf
+        # of the peg orientations that fit the square hole, the one the arm can hold over it (the
+        # smallest turn from how the peg sits now is out of reach for some holders, measured)
         for quarter in range(4):
             for flip in (1.0, -1.0):
                 Rt = Rh @ axis_angle_to_matrix([0.0, 0.0, 1.0], quarter * np.pi / 2)
                 cand = _peg_target(Rt, k, flip)
                 e = float(np.arccos(np.clip((np.trace(cand.T @ Rp) - 1) / 2, -1, 1)))
+                Rw = cand @ off[:3, :3].T
+                W = make_transform(Rw, top - Rw @ off[:3, 3])
+                e = 0.05 * e + ex.reach_error(side, W)
                 if e < err:
                     best, err = cand, e
         R_w = best @ R_off.T
-        top = hole + [0.0, 0.0, ph + 0.025]
         slipped = ex.dropped(side, "peg")
         if not (yield from ex.move(side, ex.wrist_for_object(side, "peg", top + [0.0, 0.0, 0.04], R_w), scale=0.6,
                                    abort=slipped)):
