@@ -51,7 +51,7 @@ def _f(x: float, fmt: str) -> str:
 
 def markdown(result: dict[str, Any]) -> str:
     lines = [f"### RTC ablation at delay {result['delay']} ({', '.join(result['tasks'])}; {result['trials']} trials per task)", "",
-             "| variant | chunks | success | policy steps | pauses | jerk at seams (m/s^3) | jerk inside chunks | ratio |",
+             "| variant | chunk mode | success | policy steps | pauses | jerk at seams (m/s^3) | jerk inside chunks | ratio |",
              "|---|---|---|---|---|---|---|---|"]
     for name, r in result["variants"].items():
         lines.append(f"| {name} | {r['prefix_mode']} | {_f(100 * r['average_task_success'], '{:.0f}%')} | {r.get('policy_steps', 0)} | "

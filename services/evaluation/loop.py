@@ -111,7 +111,8 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
 TINY_CPU_OVERRIDES: dict[str, Any] = {
     "optim.lr": {"backbone": 1e-4, "action_expert": 3e-4, "world_model": 3e-4},
     "optim.warmup_steps": 50, "optim.backbone_warmup_steps": 50,
-    "model.overrides": {"world_model": {"enabled": False}},
+    "model.overrides": {"world_model": {"enabled": False},
+                        "action_expert": {"hidden_size": 128, "intermediate_size": 256, "num_heads": 4}},
     "data.buffer_size": 256, "data.window": 16, "data.num_workers": 1, "data.streams": 2,
     "parallel.cpu_threads": 1,
 }
