@@ -107,6 +107,19 @@ def right_object(priv0: dict[str, Any], priv1: dict[str, Any]) -> tuple[bool | N
     return not moved, moved
 
 
+def run_trials(trial: Callable[[str, int], Trial], tasks: Sequence[str], trials: int, seed0: int,
+               progress: Callable[[Trial], None] | None = None) -> tuple[list[Trial], dict[str, Any]]:
+    """Trial ``i`` of every task uses seed ``seed0 + i``: the same initial states for every checkpoint."""
+    out = []
+    for task in tasks:
+        for i in range(trials):
+            tr = trial(task, seed0 + i)
+            out.append(tr)
+            if progress is not None:
+                progress(tr)
+    return out, summarize(out)
+
+
 class ExecutionTrace:
     """What the RTC ablation measures, per trial: execution pauses and jerk at vs inside chunk seams.
 
@@ -240,11 +253,4 @@ class Evaluator:
         return trial
 
     def run(self, progress: Callable[[Trial], None] | None = None) -> tuple[list[Trial], dict[str, Any]]:
-        trials = []
-        for task in self.config.tasks:
-            for i in range(self.config.trials):
-                tr = self.trial(task, self.config.seed0 + i)
-                trials.append(tr)
-                if progress is not None:
-                    progress(tr)
-        return trials, summarize(trials)
+        return run_trials(self.trial, self.config.tasks, self.config.trials, self.config.seed0, progress)

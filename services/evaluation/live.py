@@ -23,8 +23,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from services.evaluation.evaluate import check_tasks, right_object
-from services.evaluation.report import Trial, summarize
+from services.evaluation.evaluate import check_tasks, right_object, run_trials
+from services.evaluation.report import Trial
 from shared import schemas
 
 
@@ -140,11 +140,4 @@ class LiveEvaluator:
                 self._cv.wait(0.2)
 
     def run(self, progress: Callable[[Trial], None] | None = None) -> tuple[list[Trial], dict[str, Any]]:
-        trials = []
-        for task in self.config.tasks:
-            for i in range(self.config.trials):
-                tr = self.trial(task, self.config.seed0 + i)
-                trials.append(tr)
-                if progress is not None:
-                    progress(tr)
-        return trials, summarize(trials)
+        return run_trials(self.trial, self.config.tasks, self.config.trials, self.config.seed0, progress)
