@@ -147,7 +147,6 @@ def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, re
                          demos_glob: str | None = None, say: Callable[[str], None] = print) -> Path:
     """Collect scripted demonstrations (or use ``demos_glob``), post-train egosteer-tiny; the policy lands in ``out``."""
     import glob
-    import shutil
     import tempfile
 
     from services.trainer import train
@@ -172,10 +171,20 @@ def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, re
                                               "data.datasets": [{"name": "robot", "shards": list(shards), "weight": 1}]})
     say(f"[recipe] post-training for {cfg.optim.steps} steps in {work / 'posttrain'}")
     res = train(cfg)
+    recipe_json = json.dumps({**r, "demo_shards": [Path(x).name for x in shards]}, indent=1, default=list)
+    return install_checkpoint(res.checkpoint, out, extra={"recipe.json": recipe_json})
+
+
+def install_checkpoint(src: Path | str, out: Path | str, extra: dict[str, str] | None = None) -> Path:
+    """Copy a checkpoint directory to ``out`` atomically (a reader never sees half a checkpoint)."""
+    import shutil
+
+    out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(res.checkpoint, tmp)
-    (tmp / "recipe.json").write_text(json.dumps({**r, "demo_shards": [Path(x).name for x in shards]}, indent=1, default=list))
+    shutil.copytree(src, tmp)
+    for name, text in (extra or {}).items():
+        (tmp / name).write_text(text)
     if out.exists():
         shutil.rmtree(out)
     tmp.rename(out)

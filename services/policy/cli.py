@@ -64,13 +64,10 @@ def ensure(
             typer.echo(f"{out} holds an unreadable checkpoint ({e}); replacing it", err=True)
             shutil.rmtree(out)
     if (source / "config.json").is_file():
+        from services.evaluation.loop import install_checkpoint
+
         read_config(source)
-        tmp = out.with_name(out.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(source, tmp)
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+        install_checkpoint(source, out)
         typer.echo(f"copied {source} -> {out}")
         return
     if not build:

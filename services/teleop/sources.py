@@ -188,7 +188,22 @@ KEYMAP = {
 }
 
 
-class KeyboardSource:
+class LiveSource:
+    """A source driven by a person in real time: no episode script to restart, never finished, and
+    nothing to learn at the pedal press (the arbiter anchors the relative mapping itself)."""
+
+    def begin(self, driving: bool) -> None:
+        pass
+
+    def on_engage(self, T_R_cam: dict[str, np.ndarray], T_H: dict[str, np.ndarray]) -> None:
+        pass
+
+    @property
+    def finished(self) -> bool:
+        return False
+
+
+class KeyboardSource(LiveSource):
     """A person at this machine: keys move the selected hand's tracker, toggle its grasp, press the pedal.
 
     ``w/s`` forward/back, ``a/d`` left/right, ``r/f`` up/down, ``q/e`` turn, ``g`` open/close the hand,
@@ -209,16 +224,6 @@ class KeyboardSource:
     def feed(self, chars: Iterable[str]) -> None:
         for c in chars:
             self.keys.put(c)
-
-    def begin(self, driving: bool) -> None:
-        pass
-
-    def on_engage(self, T_R_cam: dict[str, np.ndarray], T_H: dict[str, np.ndarray]) -> None:
-        pass
-
-    @property
-    def finished(self) -> bool:
-        return False
 
     def step(self, t: float, robot_wrist_cam: dict[str, np.ndarray] | None = None,
              robot_hand_q: dict[str, np.ndarray] | None = None) -> OperatorSignals:
@@ -365,23 +370,13 @@ class UdpStandIn:
         self.sock.close()
 
 
-class AdapterSource:
+class AdapterSource(LiveSource):
     """An operator source fed by a :class:`DeviceAdapter`: the newest reading of each device."""
 
     def __init__(self, adapter: DeviceAdapter) -> None:
         self.adapter = adapter
         self.tracker: dict[str, np.ndarray] = {}
         self.glove: dict[str, np.ndarray] = {}
-
-    def begin(self, driving: bool) -> None:
-        pass
-
-    def on_engage(self, T_R_cam: dict[str, np.ndarray], T_H: dict[str, np.ndarray]) -> None:
-        pass
-
-    @property
-    def finished(self) -> bool:
-        return False
 
     def step(self, t: float, robot_wrist_cam: dict[str, np.ndarray] | None = None,
              robot_hand_q: dict[str, np.ndarray] | None = None) -> OperatorSignals:

@@ -193,6 +193,16 @@ def hold(ex: Expert, seconds: float = 5.0) -> Script:
     yield from ex.wait(seconds)
 
 
+def release(ex: Expert, side: str, lift: float) -> Script:
+    """Let go the way a person does: fingers open first (the thumb stays put), back to the pre-grasp
+    shape, then the hand lifts ``lift`` metres straight up, clear of the object."""
+    q = ex.hand[side].copy()
+    q[2:] = 0.0
+    yield from ex.hand_to(side, q, 0.4)
+    yield from ex.hand_to(side, PREGRASP, 0.3)
+    yield from ex.move_by(side, (0.0, 0.0, lift), scale=0.5)
+
+
 def half_height(ex: Expert, name: str) -> float:
     size = ex.obj(name)["size"]
     return float(size[2] if len(size) == 3 else (size[1] if len(size) == 2 else size[0]))
@@ -612,11 +622,7 @@ def upright_bottle(ex: Expert) -> Script:
         down = ex.wrist_for_object(side, bottle, goal, R_up)
         yield from ex.move(side, down, scale=0.3)
         yield from ex.wait(0.15)
-        q = ex.hand[side].copy()
-        q[2:] = 0.0
-        yield from ex.hand_to(side, q, 0.4)
-        yield from ex.hand_to(side, PREGRASP, 0.3)
-        yield from ex.move_by(side, (0.0, 0.0, 0.08), scale=0.5)
+        yield from release(ex, side, 0.08)
         yield from hold(ex, 1.5)
         return
 
@@ -739,11 +745,7 @@ def handover(ex: Expert) -> Script:
         yield from ex.move(recv, Gr, scale=0.4)
         yield from ex.hand_to(recv, CLOSED)
         yield from ex.wait(0.2)
-        q = ex.hand[giver].copy()
-        q[2:] = 0.0
-        yield from ex.hand_to(giver, q, 0.4)
-        yield from ex.hand_to(giver, PREGRASP, 0.3)
-        yield from ex.move_by(giver, (0.0, 0.0, 0.08), scale=0.5)
+        yield from release(ex, giver, 0.08)
         yield from ex.wait(0.3)
         if recv in ex.touching(obj) and giver not in ex.touching(obj) and ex.pos(obj)[2] > z0 + 0.06:
             yield from hold(ex, 2.0)
@@ -872,11 +874,7 @@ def insert_peg(ex: Expert) -> Script:
         for z in np.linspace(top[2], depth_goal, 8):
             yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], z]), best, 0.25, gain=0.3)
         yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], depth_goal]), best, 0.4, gain=0.3)
-        q = ex.hand[side].copy()
-        q[2:] = 0.0
-        yield from ex.hand_to(side, q, 0.4)
-        yield from ex.hand_to(side, PREGRASP, 0.3)
-        yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.5)
+        yield from release(ex, side, 0.1)
         yield from hold(ex, 1.5)
         return
 
