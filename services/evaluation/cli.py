@@ -20,6 +20,8 @@ def eval_command(
     height: Annotated[int, typer.Option(help="render height")] = 120,
     prefix_mode: Annotated[str, typer.Option(help="rtc: chunks conditioned on the committed prefix (training-time RTC); "
                                                   "naive: unconditioned chunks with the prefix pasted (the no-RTC baseline)")] = "rtc",
+    noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (0: deterministic chunks; "
+                                                              "default: the checkpoint's)")] = None,
 ) -> None:
     """Evaluate a checkpoint in simulation (in one process, faster than real time)."""
     from rich.console import Console
@@ -33,7 +35,8 @@ def eval_command(
         typer.echo(f"error: --prefix-mode must be rtc or naive, got {prefix_mode!r}", err=True)
         raise typer.Exit(2)
     cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
-                     video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode)
+                     video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
+                     noise_scale=noise_scale)
     console = Console()
     try:
         ev = Evaluator(checkpoint, cfg)

@@ -42,6 +42,7 @@ class EvalConfig:
     num_steps: int | None = None
     max_time_s: float | None = None  # cut trials short (tests); default: each task's time limit
     prefix_mode: str = "rtc"  # "naive": the no-RTC baseline (unconditioned chunks, prefix pasted)
+    noise_scale: float | None = None  # initial-noise scale at inference (default: the checkpoint's)
 
 
 def check_tasks(tasks: Sequence[str]) -> list[str]:
@@ -182,7 +183,7 @@ class Evaluator:
 
             torch.set_num_threads(1)
             runtime = PolicyRuntime(checkpoint, device="cpu", num_steps=config.num_steps, max_frame_age_s=1.0,
-                                    prefix_mode=config.prefix_mode)
+                                    prefix_mode=config.prefix_mode, noise_scale=config.noise_scale)
         self.config = config
         self.checkpoint = Path(checkpoint)
         self._instruction = ""

@@ -121,6 +121,7 @@ def serve(
     checkpoint: Annotated[Path, typer.Option(help="checkpoint directory")],
     device: Annotated[str, typer.Option(help="auto | cpu | cuda[:N]")] = "auto",
     num_steps: Annotated[Optional[int], typer.Option(help="Euler steps (default: the checkpoint's)")] = None,
+    noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (0: deterministic chunks)")] = None,
     connect: Annotated[Optional[str], typer.Option(help="router endpoint")] = None,
     robot_id: Annotated[Optional[str], typer.Option(help="robot namespace")] = None,
 ) -> None:
@@ -130,6 +131,8 @@ def serve(
     argv = ["--checkpoint", str(checkpoint), "--device", device]
     if num_steps:
         argv += ["--num-steps", str(num_steps)]
+    if noise_scale is not None:
+        argv += ["--noise-scale", str(noise_scale)]
     if connect:
         argv += ["--connect", connect]
     if robot_id:

@@ -146,6 +146,7 @@ class PolicyRuntime:
         seed: int = 0,
         model_id: str | None = None,
         prefix_mode: str = "rtc",
+        noise_scale: float | None = None,
     ) -> None:
         if prefix_mode not in PREFIX_MODES:
             raise ValueError(f"prefix_mode must be one of {PREFIX_MODES}, got {prefix_mode!r}")
@@ -169,6 +170,9 @@ class PolicyRuntime:
         self.required_camera = self.cameras[0]
         self.max_delay = self.config.flow.train_max_delay
         self.num_steps = num_steps or self.config.flow.num_inference_steps
+        self.noise_scale = self.config.flow.inference_noise_scale if noise_scale is None else float(noise_scale)
+        if not 0.0 <= self.noise_scale <= 1.0:
+            raise ValueError(f"noise_scale must be in [0, 1], got {self.noise_scale}")
         self.max_frame_age_s = max_frame_age_s
         self.state_tolerance_steps = state_tolerance_steps
         self.clock = clock
@@ -322,7 +326,7 @@ class PolicyRuntime:
             try:
                 out = self.model.sample_actions(
                     batch, prefix=prefix, delay=req.delay if conditioned else 0, num_steps=self.num_steps,
-                    generator=self._gen,
+                    generator=self._gen, noise_scale=self.noise_scale,
                 )
             except Exception as e:
                 self.rejects["inference_error"] += 1
@@ -381,6 +385,7 @@ class PolicyRuntime:
                 "max_delay": self.max_delay,
                 "prefix_mode": self.prefix_mode,
                 "num_steps": self.num_steps,
+                "noise_scale": self.noise_scale,
                 "horizon": self.config.inputs.chunk_horizon,
                 "instruction": self.instruction,
                 "chunks": self.counts["chunks"],

@@ -43,6 +43,7 @@ class PolicyService(Service):
         num_steps: int | None = None,
         max_frame_age_s: float = 0.5,
         cpu_threads: int = 1,
+        noise_scale: float | None = None,
         **options: Any,
     ) -> None:
         super().__init__(node, **options)
@@ -65,6 +66,7 @@ class PolicyService(Service):
             dtype=dtype,
             num_steps=num_steps,
             max_frame_age_s=float(max_frame_age_s),
+            noise_scale=None if noise_scale is None else float(noise_scale),
         )
         self._cv = threading.Condition()
         self._pending: InferenceRequest | None = None
@@ -189,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-steps", type=int, default=None)
     ap.add_argument("--max-frame-age-s", type=float, default=0.5)
     ap.add_argument("--cpu-threads", type=int, default=1)
+    ap.add_argument("--noise-scale", type=float, default=None,
+                    help="initial-noise scale in [0, 1] (0: deterministic chunks; default: the checkpoint's)")
     ap.add_argument("--connect", default=None)
     ap.add_argument("--robot-id", default=None)
     a = ap.parse_args(argv)
@@ -209,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_service(
         PolicyService, cfg, checkpoint=a.checkpoint, device=a.device, dtype=a.dtype,
         num_steps=a.num_steps, max_frame_age_s=a.max_frame_age_s, cpu_threads=a.cpu_threads,
+        noise_scale=a.noise_scale,
     )
 
 

@@ -196,3 +196,28 @@ def test_relative_prefix_matches_layout(rt):
     prefix[:, :3] += rng.normal(size=(3, 3)) * 0.01
     chunk = rt.infer(InferenceRequest(robot_id="sim0", step=10, state=state, delay=3, prefix=prefix))
     np.testing.assert_allclose(chunk.prefix, to_relative(state, prefix), atol=1e-6)
+
+
+def test_noise_scale_zero_gives_deterministic_chunks_and_bad_scales_are_refused(ckpt_dir):
+    """noise_scale=0 integrates from eps = 0: the same request gives the same chunk every time,
+    while the default scale (1) draws fresh noise per request."""
+    def runtime(**kw):
+        clock = FakeClock()
+        r = PolicyRuntime(ckpt_dir, robot_id="sim0", device="cpu", clock=clock, num_steps=3, **kw)
+        r.fake_clock = clock
+        feed(r)
+        r.set_instruction("pick up the cup")
+        return r
+
+    det = runtime(noise_scale=0.0)
+    a, b = det.infer(request(step=120, delay=4)), det.infer(request(step=120, delay=4))
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.actions[:4], a.prefix)  # the committed prefix still holds
+    assert det.status()["noise_scale"] == 0.0
+    rnd = runtime()
+    c, d = rnd.infer(request(step=120, delay=4)), rnd.infer(request(step=120, delay=4))
+    assert np.abs(c.actions[4:] - d.actions[4:]).max() > 1e-4
+    assert rnd.status()["noise_scale"] == 1.0
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="noise_scale"):
+            PolicyRuntime(ckpt_dir, device="cpu", noise_scale=bad)

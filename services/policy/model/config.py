@@ -209,6 +209,10 @@ class FlowConfig:
     num_noise_samples: int = 4  # eta draws per sample, sharing one backbone pass
     train_max_delay: int = 0  # d ~ U{0..train_max_delay}; 0 in pre-training, 5 in post-training
     num_inference_steps: int = 10
+    #: scale of the initial noise eps at inference (1 = the training distribution). Below 1 trades
+    #: the chunk's diversity for smoothness: 0 integrates from eps = 0, a deterministic chunk near
+    #: the conditional mean (measured: roughness 3.5 -> 0.08 mm per step on an undertrained model).
+    inference_noise_scale: float = 1.0
     time_embed_scale: float = 1000.0  # eta in [0, 1] scaled before the sinusoidal embedding
     deploy_delay: int = 4
     deploy_keep_steps: int = 12  # of 32 predicted steps, keep 12: 4 prefix + 8 executed

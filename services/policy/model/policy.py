@@ -170,11 +170,14 @@ class EgoSteerPolicy(nn.Module):
         num_steps: int | None = None,
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise_scale: float | None = None,
     ) -> SampleOutput:
         """Euler-integrate a chunk conditioned on a committed prefix of ``delay`` normalised actions.
 
         The backbone runs once; every denoising step reuses its KV cache. The world model is never
         run here. ``delay`` beyond the trained maximum is refused (the model never saw it).
+        ``noise_scale`` (default: the config's ``inference_noise_scale``) scales a drawn ``noise``;
+        an explicit ``noise`` is used as given.
         """
         fcfg, h, A = self.config.flow, self.config.inputs.chunk_horizon, self.config.inputs.action_dim
         max_d = max(fcfg.train_max_delay, 0)
@@ -190,7 +193,10 @@ class EgoSteerPolicy(nn.Module):
         B = kv.batch_size
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
-            noise = torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
+            scale = fcfg.inference_noise_scale if noise_scale is None else float(noise_scale)
+            if not 0.0 <= scale <= 1.0:
+                raise ValueError(f"noise_scale must be in [0, 1], got {scale}")
+            noise = scale * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
         noise = noise.to(dev, torch.float32)
         if prefix is not None:
             prefix = prefix.to(dev, torch.float32)
