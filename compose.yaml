@@ -91,6 +91,11 @@ services:
     command: ["egosteer", "run", "controller"]
     environment:
       <<: *bus-env
+    # the 100 Hz loop asks for SCHED_FIFO (shared/realtime.py); without the capability it falls
+    # back to normal scheduling and says so in its status
+    cap_add: [SYS_NICE]
+    ulimits:
+      rtprio: 99
     depends_on: [router, simulator]
     healthcheck:
       <<: *health

@@ -22,6 +22,7 @@ import multiprocessing as mp
 import os
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -103,11 +104,16 @@ def _target_stream(ticks: int) -> list:
     return out
 
 
-def realtime(ticks: int) -> dict:
-    """The controller loop at 100 Hz in real time (as the controller service runs it) while another
-    process runs the simulator with both cameras; targets replay a scripted demonstration."""
+def realtime(ticks: int, pacing: str = "service") -> dict:
+    """The controller loop at 100 Hz in real time while another process runs the simulator with
+    both cameras; targets replay a scripted demonstration.
+
+    ``pacing="service"``: exactly the controller service's loop (:class:`shared.realtime.RateLoop`,
+    sleep then spin to the slot, on a thread with raised priority); ``"sleep"``: the plain
+    sleep-until-the-slot loop it replaced, for comparison."""
     from services.controller.calibration import HandEyeCalibration
     from services.controller.core import Controller
+    from shared.realtime import RateLoop, raise_priority
 
     stream = _target_stream(ticks)
     stop = mp.Event()
@@ -115,14 +121,16 @@ def realtime(ticks: int) -> dict:
     sim.start()
     time.sleep(2.0)
     ctrl = Controller(HandEyeCalibration.factory())
-    misses = late = 0
     work: list[float] = []
-    slot = time.monotonic()
-    try:
+    result: dict = {}
+
+    def loop() -> None:
+        sched = raise_priority() if pacing == "service" else "normal"
+        rl = RateLoop(0.01, spin_s=0.002 if pacing == "service" else 0.0)
+        rl.start()
         for k in range(ticks):
             t0 = time.monotonic()
-            if t0 > slot + 0.01:
-                late += 1
+            rl.tick_started(t0)
             wr, hands = stream[k % len(stream)]
             for s, T in wr.items():
                 ctrl.set_wrist_target(s, T, t0)
@@ -130,19 +138,20 @@ def realtime(ticks: int) -> dict:
                 if q is not None:
                     ctrl.set_hand_joints(s, q, t0)
             ctrl.tick(t0)
-            t1 = time.monotonic()
-            work.append(t1 - t0)
-            if t1 > slot + 0.01:
-                misses += 1
-            slot += 0.01
-            if slot < t1 - 0.1:
-                slot = t1
-            time.sleep(max(0.0, slot - time.monotonic()))
+            work.append(time.monotonic() - t0)
+            rl.wait()
+        result.update(rl.stats(), scheduling=sched)
+
+    try:
+        th = threading.Thread(target=loop, name="control-loop")  # its own thread, as in the service
+        th.start()
+        th.join()
     finally:
         stop.set()
         sim.join(5)
     p50, p99 = _pct(work)
-    return {"ticks": ticks, "misses": misses, "late_starts": late, "per_10k": 1e4 * misses / max(ticks, 1),
+    return {"ticks": ticks, "misses": result["deadline_misses"], "late_starts": result["late_starts"],
+            "per_10k": result["misses_per_10k"], "scheduling": result["scheduling"], "pacing": pacing,
             "work_p50_ms": p50, "work_p99_ms": p99}
 
 
@@ -166,19 +175,28 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=10_000)
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--pacing", default="service", choices=("service", "sleep", "both"),
+                    help="service: the controller service's RateLoop with raised priority; sleep: plain sleep loop")
+    ap.add_argument("--only-realtime", action="store_true", help="skip the step-time and demos/min parts")
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
-    s = step_times(a.episodes)
-    c50, c99 = s["controller"]
-    f50, f99 = s["full_tick"]
-    print(f"controller tick (IK both arms + hands @80 Hz): p50 {c50:.2f} ms, p99 {c99:.2f} ms over {s['n']} ticks "
-          f"= {c50 / 10:.1%} / {c99 / 10:.1%} of the 10 ms period")
-    print(f"whole in-process tick (operator, arbiter, controller, physics): p50 {f50:.2f} ms, p99 {f99:.2f} ms")
+    if not a.only_realtime:
+        s = step_times(a.episodes)
+        c50, c99 = s["controller"]
+        f50, f99 = s["full_tick"]
+        print(f"controller tick (IK both arms + hands @80 Hz): p50 {c50:.2f} ms, p99 {c99:.2f} ms over {s['n']} ticks "
+              f"= {c50 / 10:.1%} / {c99 / 10:.1%} of the 10 ms period")
+        print(f"whole in-process tick (operator, arbiter, controller, physics): p50 {f50:.2f} ms, p99 {f99:.2f} ms")
     if not a.skip_realtime:
-        r = realtime(a.ticks)
-        print(f"controller at 100 Hz in real time beside the simulator (physics 100 Hz, 2 cameras 30 Hz): {r['misses']} deadline misses in "
-              f"{r['ticks']} ticks = {r['per_10k']:.1f} per 10,000 (target < 10); late starts {r['late_starts']}; "
-              f"tick work p50 {r['work_p50_ms']:.2f} ms, p99 {r['work_p99_ms']:.2f} ms")
+        for pacing in (("service", "sleep") if a.pacing == "both" else (a.pacing,)):
+            r = realtime(a.ticks, pacing)
+            print(f"controller at 100 Hz in real time beside the simulator (physics 100 Hz, 2 cameras 30 Hz), "
+                  f"pacing {pacing} ({r['scheduling']} scheduling): {r['misses']} deadline misses in "
+                  f"{r['ticks']} ticks = {r['per_10k']:.1f} per 10,000 (target < 10); late starts {r['late_starts']}; "
+                  f"tick work p50 {r['work_p50_ms']:.2f} ms, p99 {r['work_p99_ms']:.2f} ms; load {os.getloadavg()[0]:.2f}",
+                  flush=True)
+    if a.only_realtime:
+        return
     for label, d in demos_per_minute(a.episodes).items():
         print(f"demonstrations/min, {label}: {d['per_min']:.1f} ({d['episodes']} episodes, {d['success']} ok, "
               f"{d['real_time_factor']:.1f}x real time)")

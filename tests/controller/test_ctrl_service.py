@@ -58,7 +58,11 @@ def test_controller_service_tracks_targets_and_survives_bad_ones(bus_cfg, node):
         assert np.linalg.norm(hand_pose(state, "left")[0][:3, 3] - goal[:3, 3]) < 0.005
         st = node.rpc(node.topics.rpc("controller"), "status").result
         assert st["rejects"].get("schema", 0) + st["rejects"].get("msgpack", 0) >= 1
-        assert st["details"]["ticks"] > 50
+        d = st["details"]
+        assert d["ticks"] > 50
+        # the loop reports how it is scheduled and what it missed (root here: SCHED_FIFO)
+        assert d["scheduling"] in ("fifo", "nice", "normal") and d["deadline_misses"] <= d["ticks"]
+        assert d["late_starts"] >= 0
     finally:
         stop.set()
         th.join(10)
