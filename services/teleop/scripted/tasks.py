@@ -31,37 +31,108 @@ def lifted(ex: Expert, side: str, name: str, z0: float, dz: float) -> bool:
     return side in ex.touching(name) and ex.pos(name)[2] > z0 + dz
 
 
-def crowding(ex: Expert, name: str, heading: float) -> float:
-    """How much a top grasp of ``name`` along ``heading`` would sweep into its neighbours (m of
-    overlap): the fingertips close beyond the object's far side and the thumb on the near side, so
-    a person grasps a cube next to another one from the free side."""
+def _hand_samples(ex: Expert, side: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (flange frame) and radii covering the hand's collision geoms in hand shape ``q``: the
+    operator's sense of their own hand's size (the open thumb sticks out ~9 cm to the side)."""
+    key = ("hand_samples", side, tuple(np.round(np.asarray(q, dtype=np.float64), 3)))
+    hit = ex.notes.get(key)
+    if hit is not None:
+        return hit
+    import mujoco
+
+    from shared import robot
+
+    m = ex.sim.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = ex.sim.data.qpos
+    for jn, v in zip(robot.HAND_JOINT_NAMES[side], q, strict=True):
+        d.qpos[m.joint(jn).qposadr[0]] = v
+    for f in ("index", "middle", "ring", "little"):  # the coupled distal joints
+        prox = float(q[2 + ("index", "middle", "ring", "little").index(f)])
+        d.qpos[m.joint(f"{side}_hand_{f}_distal").qposadr[0]] = prox * rm.FINGER_COUPLING
+    d.qpos[m.joint(f"{side}_hand_thumb_distal").qposadr[0]] = float(q[1]) * rm.THUMB_COUPLING
+    mujoco.mj_kinematics(m, d)
+    hb = m.body(f"{side}_hand").id
+    R_f, p_f = d.xmat[hb].reshape(3, 3), d.xpos[hb]
+    k = 0 if side == "left" else 1
+    pts, rad = [], []
+    for g in np.flatnonzero(ex.sim.world.geom_hand == k):
+        if not (m.geom_contype[g] or m.geom_conaffinity[g]):
+            continue
+        c, Rg, s = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
+        t = int(m.geom_type[g])
+        if t in (int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER)):
+            for u in np.linspace(-1.0, 1.0, 3):
+                pts.append(c + Rg[:, 2] * u * s[1])
+                rad.append(s[0])
+        elif t == int(mujoco.mjtGeom.mjGEOM_BOX):
+            r = float(min(s))
+            a, b = sorted(range(3), key=lambda i: -s[i])[:2]
+            for u in np.linspace(-1.0, 1.0, 3):
+                for v in np.linspace(-1.0, 1.0, 3):
+                    pts.append(c + Rg[:, a] * u * max(s[a] - r, 0.0) + Rg[:, b] * v * max(s[b] - r, 0.0))
+                    rad.append(r)
+        else:
+            pts.append(c)
+            rad.append(float(s[0]))
+    P = (np.asarray(pts) - p_f) @ R_f  # into the flange frame
+    out = (P, np.asarray(rad))
+    ex.notes[key] = out
+    return out
+
+
+def _geom_distance(m, d, g: int, P: np.ndarray) -> np.ndarray:
+    """Signed distance (m) from world points ``P`` to geom ``g`` (box, cylinder, sphere, capsule)."""
+    import mujoco
+
+    c, R, s = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
+    L = (P - c) @ R
+    t = int(m.geom_type[g])
+    if t == int(mujoco.mjtGeom.mjGEOM_BOX):
+        q = np.abs(L) - s[:3]
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    if t == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
+        q = np.stack([np.linalg.norm(L[:, :2], axis=1) - s[0], np.abs(L[:, 2]) - s[1]], axis=1)
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    if t == int(mujoco.mjtGeom.mjGEOM_CAPSULE):
+        z = np.clip(L[:, 2], -s[1], s[1])
+        return np.linalg.norm(L - np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=1), axis=1) - s[0]
+    return np.linalg.norm(L, axis=1) - s[0]
+
+
+def crowding(ex: Expert, side: str, name: str, G: np.ndarray, hand: np.ndarray = CLOSED, margin: float = 0.01) -> float:
+    """How much a top grasp of ``name`` at wrist pose ``G`` would run the hand into its neighbours
+    (sum of overlaps, m, with ``margin`` of room): the open hand at the grasp pose and half-closed
+    toward ``hand``, checked against the neighbours' actual shapes. The open thumb sticks out ~9 cm
+    to the side near the palm, the fingertips ~11 cm beyond the object's centre; a person grasps a
+    can standing next to another one so that neither lands on it."""
+    m, d = ex.sim.model, ex.sim.data
     objs = ex.refresh()["objects"]
-    c = ex.pos(name)[:2]
-    d = np.array([np.cos(heading), np.sin(heading)])
-    n = np.array([-d[1], d[0]])
-    r0 = float(max(objs[name]["size"][:2]))
-    pen = 0.0
+    c = ex.pos(name)
+    bid = m.body(name).id
+    near = set()
     for other, o in objs.items():
-        if other == name:
-            continue
-        q = np.asarray(o["pos"], dtype=np.float64)[:2] - c
-        if float(np.linalg.norm(q)) > 0.25:
-            continue
-        size = o["size"]
-        r = float(max(size[:2])) if len(size) >= 2 else float(size[0])
-        along, lat = float(q @ d), abs(float(q @ n))
-        # the hand's footprint: the open fingertips come down ~11 cm beyond the object's centre, a
-        # palm's width across; the thumb behind it
-        if 0.0 <= along < 0.115 + r:
-            pen += max(0.0, 0.05 + r - lat)
-        elif -(r0 + 0.05 + r) < along < 0.0:
-            pen += max(0.0, 0.04 + r - lat)
+        if other != name and float(np.linalg.norm(np.asarray(o["pos"])[:2] - c[:2])) < 0.3:
+            near.add(m.body(other).id)
+    if not near:
+        return 0.0
+    roots = m.body_rootid[m.geom_bodyid]
+    geoms = [g for g in range(m.ngeom) if roots[g] in near and roots[g] != bid
+             and (m.geom_contype[g] or m.geom_conaffinity[g])]
+    F = ex.wrist_to_flange(G)
+    pen = 0.0
+    for q in (PREGRASP, 0.5 * (PREGRASP + np.asarray(hand))):
+        P, r = _hand_samples(ex, side, q)
+        W = P @ F[:3, :3].T + F[:3, 3]
+        for g in geoms:
+            pen += float(np.maximum(0.0, r + margin - _geom_distance(m, d, g, W)).sum())
     return pen
 
 
-def free_heading(ex: Expert, side: str, name: str) -> float:
-    """The grasp heading: the comfortable one, unless it would knock a neighbour (then a quarter
-    turn for boxes, a tilt for round objects) or the arm cannot reach it."""
+def free_heading(ex: Expert, side: str, name: str, hand: np.ndarray = CLOSED) -> float:
+    """The grasp heading: the comfortable one, unless the hand would knock a neighbour there (then
+    the smallest turn that clears it: quarter turns for boxes, any heading for round objects) and
+    the arm can reach it."""
     size = ex.obj(name)["size"]
     from services.simulator.kinematics import fold_box_yaw
 
@@ -71,24 +142,27 @@ def free_heading(ex: Expert, side: str, name: str) -> float:
         cands = [hq, hq + np.pi / 2, hq - np.pi / 2]
     else:
         h0 = grasp_heading(side, c) + float(ex.rng.normal(0.0, ex.style.heading_jitter))
-        cands = [h0, h0 + 0.5, h0 - 0.5, h0 + 1.0, h0 - 1.0]
-    crowd = [crowding(ex, name, h) for h in cands]
+        cands = [h0] + [h0 + s * a for a in (0.3, 0.6, 0.9, 1.2, 1.5) for s in (1.0, -1.0)]
+    grasps = [ex.top_grasp(side, name, heading=h) for h in cands]
+    crowd = [crowding(ex, side, name, G, hand) for G in grasps]
     least = min(crowd)
     if crowd[0] <= least + 0.002:
         return cands[0]  # (a steeper pitch is the answer to reach: reachable_grasp)
-    for h, cr in zip(cands, crowd):
-        if cr <= least + 0.002 and ex.reach_error(side, ex.top_grasp(side, name, heading=h)) < 0.01:
+    for h, G, cr in zip(cands, grasps, crowd):
+        if cr <= least + 0.002 and ex.reach_error(side, G) < 0.01:
             return h
-    return cands[0]
+    # nothing clear is reachable: the least crowded of the reachable ones
+    ok = [(cr, h) for h, G, cr in zip(cands, grasps, crowd) if ex.reach_error(side, G) < 0.01]
+    return min(ok)[1] if ok else cands[0]
 
 
 def reachable_grasp(ex: Expert, side: str, name: str, *, pitch: float | None = None, heading: float | None = None,
-                    depth: float = 0.0) -> np.ndarray:
+                    depth: float = 0.0, hand: np.ndarray = CLOSED) -> np.ndarray:
     """The top grasp, steeper (fingers pointing more downward) if the arm cannot reach the default:
     low, far-out targets otherwise bring the forearm down onto the table. The heading avoids
     sweeping neighbouring objects (:func:`free_heading`)."""
     if heading is None:
-        heading = free_heading(ex, side, name)
+        heading = free_heading(ex, side, name, hand)
     G = ex.top_grasp(side, name, pitch=pitch, heading=heading, depth=depth)
     if pitch is not None or ex.reach_error(side, G) < 0.004:
         return G
@@ -103,7 +177,7 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
         if ex.time_left() < 3.0:
             return False
         z0 = float(ex.pos(name)[2])
-        G = reachable_grasp(ex, side, name, pitch=pitch, heading=heading, depth=depth)
+        G = reachable_grasp(ex, side, name, pitch=pitch, heading=heading, depth=depth, hand=hand)
         G[:3, 3] += ex.aim_error()
         pre = G.copy()
         pre[2, 3] += ex.uniform(*ex.style.approach_height)
