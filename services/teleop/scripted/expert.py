@@ -36,8 +36,11 @@ PREGRASP = np.array(rm.HAND_PREGRASP, dtype=np.float64)
 CLOSED = np.array(rm.HAND_CLOSED, dtype=np.float64)
 #: a pinch for objects that will be set down again: the pads meet the sides at mid-height instead of
 #: curling under the object (a full wrap puts the fingertips under it and on the table, where they
-#: cannot extend again at release, and opening then shoves the object 5-10 cm; measured)
-PINCH = np.array([rm.THUMB_ROT_RANGE[1], 1.0, 0.7, 0.7, 0.7, 0.7])
+#: cannot extend again at release, and opening then shoves the object 5-10 cm; measured). The thumb
+#: closes mostly sideways across the near face: aimed well past the contact (1.3 of its 1.4 rad) it
+#: keeps pressing the object into the fingers; at 1.0 with the fingers at 0.7 it reached its target
+#: and the grip went slack within a second of the lift (contact force 15 N -> 3 N, then a slip)
+PINCH = np.array([rm.THUMB_ROT_RANGE[1], 1.3, 0.9, 0.9, 0.9, 0.9])
 #: index extended, the other fingers and the thumb curled: for pressing buttons
 POINT = np.array([rm.THUMB_ROT_RANGE[1], 1.2, 0.0, rm.FINGER_RANGE[1], rm.FINGER_RANGE[1], rm.FINGER_RANGE[1]])
 
