@@ -295,6 +295,9 @@ class Expert:
                 err = np.asarray(p_goal) - self.pos(name)
                 if np.linalg.norm(err) < tol:
                     return
+                if float(np.linalg.norm(self.wrist[side][:3, 3] - self.robot_wrist(side)[:3, 3])) > 0.02:
+                    yield  # the arm is not following (out of reach): pushing the wish further only winds up
+                    continue
                 W = self.wrist[side].copy()
                 W[:3, 3] += gain * err
                 self.wrist[side] = W

@@ -202,7 +202,7 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
 
 def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float = 0.08, release: np.ndarray = PREGRASP,
           descend_scale: float = 0.4, retreat: float = 0.1, upright: bool = True, roll: bool = False,
-          drop_tol: float | None = None) -> Script:
+          drop_tol: float | None = None, lean: bool = False) -> Script:
     """Carry the held object so its centre is at ``p_goal`` (turned upright), release, retreat up.
 
     ``roll`` (balls): loosen the grip, then lift away while the hand opens, so the fingers leave the
@@ -219,6 +219,24 @@ def place(ex: Expert, side: str, name: str, p_goal: np.ndarray, *, above: float 
     R = ex.face_toward(side, R, p_goal[:2])
     slipped = ex.dropped(side, name)
     hover = ex.wrist_for_object(side, name, p_goal + [0.0, 0.0, above], R)
+    if ex.reach_error(side, hover) > 0.01:
+        # out of the arm's comfortable reach (a goal across the body): turn the hand about the
+        # vertical, and over a container also tip the fingers up (the object sits ~11 cm out along
+        # them, so it reaches farther; a tilted object still drops in) or hold it higher
+        f = R[:, 2]
+        a = np.cross([0.0, 0.0, 1.0], f)
+        a = a / max(float(np.linalg.norm(a)), 1e-6)
+        cands, ups = [hover], [0.0]
+        for up in ((0.0, 0.05) if lean else (0.0,)):
+            for pitch in ((0.0, -0.3, -0.6, -0.9, 0.3) if lean else (0.0,)):
+                for yaw in (0.0, 0.3, -0.3):
+                    if up == 0.0 and pitch == 0.0 and yaw == 0.0:
+                        continue
+                    Rc = axis_angle_to_matrix([0.0, 0.0, 1.0], yaw) @ axis_angle_to_matrix(a, pitch) @ R
+                    cands.append(ex.wrist_for_object(side, name, p_goal + [0.0, 0.0, above + up], Rc))
+                    ups.append(up)
+        hover = ex.most_reachable(side, cands)
+        above += ups[next(i for i, c in enumerate(cands) if c is hover)]
     if not (yield from ex.move(side, hover, scale=0.8, abort=slipped)):
         return False
     yield from ex.hesitate()
@@ -341,7 +359,7 @@ def place_in_bowl(ex: Expert) -> Script:
     yield from park(ex, other(side))
     # released in the air over the opening, so a full wrap (the firmest grasp) is fine
     if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.012), hand=CLOSED, lift=0.12, above=0.06,
-                                  retreat=0.08)):
+                                  retreat=0.08, lean=True)):
         yield from hold(ex, 1.5)
 
 
@@ -351,7 +369,7 @@ def ball_in_bucket(ex: Expert) -> Script:
     yield from park(ex, other(side))
     tol = float(ex.refresh()["goal"]["inner_radius"]) - half_height(ex, target) - 0.008
     if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.015), hand=CLOSED, lift=0.15, above=0.06,
-                                  retreat=0.08, drop_tol=tol)):
+                                  retreat=0.08, drop_tol=tol, lean=True)):
         yield from hold(ex, 1.5)
 
 
@@ -401,7 +419,7 @@ def pack_two_objects(ex: Expert) -> Script:
             p = c + s * 0.45 * hy * y_box
             return np.array([p[0], p[1], float(g["rim_z"]) + half_height(ex, name) + 0.012])
 
-        yield from pick_and_place(ex, side, name, goal, hand=CLOSED, lift=0.12, above=0.05)
+        yield from pick_and_place(ex, side, name, goal, hand=CLOSED, lift=0.12, above=0.05, lean=True)
         yield from park(ex, side, dx=-0.04, dy=0.08)
     yield from hold(ex, 1.5)
 
