@@ -14,6 +14,7 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 log = logging.getLogger("egosteer.realtime")
@@ -31,7 +32,7 @@ class RateLoop:
     period_s: float
     spin_s: float = 0.002
     resync_s: float = 0.1
-    clock: callable = time.monotonic  # type: ignore[valid-type]
+    clock: Callable[[], float] = time.monotonic
     misses: int = 0
     late_starts: int = 0
     ticks: int = 0
