@@ -41,6 +41,10 @@ CLOSED = np.array(rm.HAND_CLOSED, dtype=np.float64)
 #: keeps pressing the object into the fingers; at 1.0 with the fingers at 0.7 it reached its target
 #: and the grip went slack within a second of the lift (contact force 15 N -> 3 N, then a slip)
 PINCH = np.array([rm.THUMB_ROT_RANGE[1], 1.3, 0.9, 0.9, 0.9, 0.9])
+#: a ball grip: the fingers wrap it (1.1 of 1.45 rad) with the thumb aimed past the contact. The
+#: full CLOSED wrap squeezes a ball out toward the palm's base within ~2 s of carrying (contact
+#: force 55 N -> 13 N, measured), this one keeps it
+WRAP = np.array([rm.THUMB_ROT_RANGE[1], 1.3, 1.1, 1.1, 1.1, 1.1])
 #: index extended, the other fingers and the thumb curled: for pressing buttons
 POINT = np.array([rm.THUMB_ROT_RANGE[1], 1.2, 0.0, rm.FINGER_RANGE[1], rm.FINGER_RANGE[1], rm.FINGER_RANGE[1]])
 

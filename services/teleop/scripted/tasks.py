@@ -14,7 +14,7 @@ import numpy as np
 
 from services.simulator import robot_mjcf as rm
 from services.simulator.kinematics import grasp_heading, top_grasp_flange_pose, wrist_rotation, yaw_of
-from services.teleop.scripted.expert import CLOSED, OPEN, PINCH, POINT, PREGRASP, Expert, Script, other
+from services.teleop.scripted.expert import CLOSED, OPEN, PINCH, POINT, PREGRASP, WRAP, Expert, Script, other
 from shared.geometry import axis_angle_to_matrix, make_transform, quat_to_matrix
 
 TABLE_Z = rm.TABLE_HEIGHT
@@ -336,7 +336,7 @@ def place_on_plate(ex: Expert) -> Script:
         return np.array([c[0] + jitter[0] * g["radius"], c[1] + jitter[1] * g["radius"],
                          float(g["surface_z"]) + half_height(ex, target) + 0.004])
 
-    if (yield from pick_and_place(ex, side, target, goal, hand=CLOSED if ball else PINCH, roll=ball)):
+    if (yield from pick_and_place(ex, side, target, goal, hand=WRAP if ball else PINCH, roll=ball)):
         yield from hold(ex, 1.5)
 
 
