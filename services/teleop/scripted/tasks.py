@@ -766,11 +766,29 @@ def pour_into_bowl(ex: Expert) -> Script:
     g = ex.refresh()["goal"]
     bowl = np.asarray(g["center"], dtype=np.float64)
     W = ex.robot_wrist(side)
-    out = -W[:3, 0]  # from the palm toward the cup: the side the cup tips to
     c_now = ex.pos(cup) + ex.rot(cup)[:, 2] * 0.042
-    target_c = np.array([bowl[0], bowl[1], float(g["rim_z"]) + 0.11]) - out * 0.04
-    carry = W.copy()
-    carry[:3, 3] += target_c - c_now
+    cupax = ex.rot(cup)[:, 2]
+    # the carry pose, turned about the vertical through the cup (it stays upright) to what the arm
+    # can reach both upright over the bowl and tipped: a bowl across the body is out of reach with
+    # the grasp's own heading (the cup stopped 10+ cm short and swung away while tipping, measured)
+    best = None
+    for yaw in (0.0, 0.3, -0.3, 0.6, -0.6, 0.9, -0.9):
+        Rz = axis_angle_to_matrix([0.0, 0.0, 1.0], yaw)
+        Wy = make_transform(Rz @ W[:3, :3], c_now + Rz @ (W[:3, 3] - c_now))
+        out_y = -Wy[:3, 0]  # from the palm toward the cup: the side the cup tips to
+        tc = np.array([bowl[0], bowl[1], float(g["rim_z"]) + 0.11]) - out_y * 0.04
+        cy = Wy.copy()
+        cy[:3, 3] += tc - c_now
+        zf_y = cy[:3, 2]
+        a_y = max((2.2, -2.2), key=lambda a: float(np.dot(axis_angle_to_matrix(zf_y, a) @ (Rz @ cupax), out_y)))
+        Ra = axis_angle_to_matrix(zf_y, a_y)
+        tipped = make_transform(Ra @ cy[:3, :3], tc + Ra @ (cy[:3, 3] - tc))
+        e = ex.reach_error(side, cy) + ex.reach_error(side, tipped) + 0.002 * abs(yaw)
+        if best is None or e < best[0]:
+            best = (e, cy, out_y)
+        if yaw == 0.0 and e < 0.01:
+            break
+    _, carry, out = best
     yield from ex.move(side, carry, scale=0.6)
     zf = ex.robot_wrist(side)[:3, 2]
     cupax = ex.rot(cup)[:, 2]
