@@ -357,8 +357,10 @@ def place_in_bowl(ex: Expert) -> Script:
     target = ex.info["roles"]["target"]
     side = task_side(ex, target)
     yield from park(ex, other(side))
-    # released in the air over the opening, so a full wrap (the firmest grasp) is fine
-    if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.012), hand=CLOSED, lift=0.12, above=0.06,
+    # released in the air over the opening: blocks in the full CLOSED wrap (the firmest grasp; the
+    # PINCH fixed 5 seeds and broke 6, measured), balls in the WRAP (CLOSED squeezes them out)
+    hand = WRAP if is_ball(ex, target) else CLOSED
+    if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.012), hand=hand, lift=0.12, above=0.06,
                                   retreat=0.08, lean=True)):
         yield from hold(ex, 1.5)
 
