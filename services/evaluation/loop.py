@@ -107,10 +107,12 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
 #: egosteer-tiny on this CPU (the schedule of services/trainer/recipes/posttrain-tiny.yaml rather than the
 #: paper's 2B post-training rates and 2000-step warm-up), world model off (below), one compute
 #: thread and one loader process: on 2 shared cores a second intra-op thread loses more to
-#: contention than it gains.
+#: contention than it gains. The rates decay on a cosine to 0.1x: at a constant rate the open-loop
+#: error plateaued (30.9 mm at 2000 steps, the same as at 1000, holding still 28.0), while 300 steps
+#: at 0.1x the rate brought it to 27.6 mm and widened the gap to shuffled images (30.9 mm).
 TINY_CPU_OVERRIDES: dict[str, Any] = {
     "optim.lr": {"backbone": 1e-4, "action_expert": 3e-4, "world_model": 3e-4},
-    "optim.warmup_steps": 50, "optim.backbone_warmup_steps": 50,
+    "optim.warmup_steps": 50, "optim.backbone_warmup_steps": 50, "optim.decay": "cosine",
     "model.overrides": {"world_model": {"enabled": False},
                         "action_expert": {"hidden_size": 128, "intermediate_size": 256, "num_heads": 4}},
     "data.buffer_size": 256, "data.window": 16, "data.num_workers": 1, "data.streams": 2,

@@ -64,17 +64,20 @@ def collect(
     st = stack or RobotStack(image_size=image_size if render else None)
     summary = CollectSummary()
     writer = RobotShardWriter(out_dir, prefix, episodes_per_shard) if render else None
+    # Seed-major order: every shard holds every task. With one task per shard a trainer's stream
+    # reads one task for hundreds of samples, and a small shuffle buffer then feeds it single-task
+    # batches for hundreds of steps (what the CPU recipes' 256-sample buffer did to the sim demos).
+    order = [(task, seed) for seed in range(seed0, seed0 + episodes) for task in tasks]
     try:
-        for task in tasks:
-            for seed in range(seed0, seed0 + episodes):
-                rec = EpisodeRecorder(keep_failures=keep_failures) if writer is not None else None
-                res = st.run_episode(task, seed, recorder=rec)
-                if writer is not None and res.episode is not None:
-                    writer.write(res.episode)
-                res.episode = None  # do not keep the frames in memory
-                summary.results.append(res)
-                if on_episode is not None:
-                    on_episode(res)
+        for task, seed in order:
+            rec = EpisodeRecorder(keep_failures=keep_failures) if writer is not None else None
+            res = st.run_episode(task, seed, recorder=rec)
+            if writer is not None and res.episode is not None:
+                writer.write(res.episode)
+            res.episode = None  # do not keep the frames in memory
+            summary.results.append(res)
+            if on_episode is not None:
+                on_episode(res)
         if writer is not None:
             writer.close()
             summary.shards = list(writer.shards)

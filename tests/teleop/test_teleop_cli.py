@@ -17,3 +17,17 @@ def test_collect_writes_shards_and_prints_a_summary(tmp_path):
 def test_collect_rejects_unknown_tasks():
     r = CliRunner().invoke(app, ["collect", "--task", "juggle", "--episodes", "1"])
     assert r.exit_code != 0 and "juggle" in r.output
+
+
+def test_collect_interleaves_tasks_so_every_shard_mixes_them(tmp_path):
+    """Seed-major order: a trainer reading shards in sequence never sees one task for a whole shard."""
+    from services.teleop.collect import collect
+    from shared.episode import read_shard
+
+    s = collect(["press_button", "lift_box"], 2, out_dir=tmp_path, image_size=(48, 36), episodes_per_shard=2)
+    assert [(r.task, r.seed) for r in s.results] == [("press_button", 0), ("lift_box", 0),
+                                                     ("press_button", 1), ("lift_box", 1)]
+    kept = [r.task for r in s.results if r.success]
+    assert len(kept) == 4, s.results  # both tasks are >= 98 % scripted: these seeds succeed
+    for shard in s.shards:
+        assert {e.key.split("_s")[0] for e in read_shard(shard)} == {"press_button", "lift_box"}
