@@ -370,7 +370,7 @@ def ball_in_bucket(ex: Expert) -> Script:
     side = task_side(ex, target)
     yield from park(ex, other(side))
     tol = float(ex.refresh()["goal"]["inner_radius"]) - half_height(ex, target) - 0.008
-    if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.015), hand=CLOSED, lift=0.15, above=0.06,
+    if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.015), hand=WRAP, lift=0.15, above=0.06,
                                   retreat=0.08, drop_tol=tol, lean=True)):
         yield from hold(ex, 1.5)
 
