@@ -360,8 +360,12 @@ def place_in_bowl(ex: Expert) -> Script:
     # released in the air over the opening: blocks in the full CLOSED wrap (the firmest grasp; the
     # PINCH fixed 5 seeds and broke 6, measured), balls in the WRAP (CLOSED squeezes them out)
     hand = WRAP if is_ball(ex, target) else CLOSED
+    # cubes and blocks with the palm 1 cm higher: at the usual height the index, middle and ring
+    # fingers stop against the table at ~0.2 rad, the block is held by the thumb and little finger
+    # only and squeezed out during the carry (50 seeds: 44 -> 46)
+    depth = 0.0 if is_ball(ex, target) else 0.01
     if (yield from pick_and_place(ex, side, target, _drop_goal(ex, target, 0.012), hand=hand, lift=0.12, above=0.06,
-                                  retreat=0.08, lean=True)):
+                                  retreat=0.08, lean=True, depth=depth)):
         yield from hold(ex, 1.5)
 
 
