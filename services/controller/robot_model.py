@@ -138,9 +138,7 @@ class RobotFK:
         self._q = np.array([m.joint(n).qposadr[0] for n in robot.JOINT_NAMES])
         self._distal = []
         for s in SIDES:
-            for f, src in (("thumb", "thumb_flex"), ("index", "index"), ("middle", "middle"), ("ring", "ring"),
-                           ("little", "little")):
-                c = rm.THUMB_COUPLING if f == "thumb" else rm.FINGER_COUPLING
+            for f, (src, c) in rm.DISTAL_COUPLING.items():
                 self._distal.append((m.joint(f"{s}_hand_{f}_distal").qposadr[0], m.joint(f"{s}_hand_{src}").qposadr[0], c))
         self._wrist = {s: m.site(robot.WRIST_SITE[s]).id for s in SIDES}
         self._tips = {s: np.array([m.site(n).id for n in robot.FINGERTIP_SITES[s]]) for s in SIDES}

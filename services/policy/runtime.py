@@ -170,9 +170,7 @@ class PolicyRuntime:
         self.required_camera = self.cameras[0]
         self.max_delay = self.config.flow.train_max_delay
         self.num_steps = num_steps or self.config.flow.num_inference_steps
-        self.noise_scale = self.config.flow.inference_noise_scale if noise_scale is None else float(noise_scale)
-        if not 0.0 <= self.noise_scale <= 1.0:
-            raise ValueError(f"noise_scale must be in [0, 1], got {self.noise_scale}")
+        self.noise_scale = self.config.flow.noise_scale(noise_scale)  # refused here, before serving
         self.max_frame_age_s = max_frame_age_s
         self.state_tolerance_steps = state_tolerance_steps
         self.clock = clock

@@ -112,6 +112,20 @@ HAND_KP = {"thumb_rot": 4.0, "thumb_flex": 4.0, "index": 3.0, "middle": 3.0, "ri
 HAND_FORCE = 1.2  #: actuator torque limit (N m): ~10 N at a fingertip, like the RY-H2
 HAND_ARMATURE = 0.002
 GRIP_FRICTION = (1.5, 0.02, 0.002)  #: sliding, torsional, rolling (condim 4: torsional friction resists spin)
+#: each passive distal joint follows one actuated joint (the equality constraints below):
+#: distal finger -> (actuated source joint, coupling ratio)
+DISTAL_COUPLING = {"thumb": ("thumb_flex", THUMB_COUPLING), "index": ("index", FINGER_COUPLING),
+                   "middle": ("middle", FINGER_COUPLING), "ring": ("ring", FINGER_COUPLING),
+                   "little": ("little", FINGER_COUPLING)}
+
+
+def hand_joint_values(side: str, q: np.ndarray) -> dict[str, float]:
+    """Every hand joint's angle (the 6 actuated ones and the coupled distal ones) for the 6-D hand
+    command ``q``, by joint name: what the hand settles to, for setting a pose directly."""
+    vals = {f"{side}_hand_{j}": float(v) for j, v in zip(robot.HAND_JOINTS, q, strict=True)}
+    for f, (src, c) in DISTAL_COUPLING.items():
+        vals[f"{side}_hand_{f}_distal"] = vals[f"{side}_hand_{src}"] * c
+    return vals
 
 #: Hand joint presets (thumb_rot, thumb_flex, index, middle, ring, little), rad.
 HAND_HOME = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -213,6 +213,13 @@ class FlowConfig:
     #: the chunk's diversity for smoothness: 0 integrates from eps = 0, a deterministic chunk near
     #: the conditional mean (measured: roughness 3.5 -> 0.08 mm per step on an undertrained model).
     inference_noise_scale: float = 1.0
+
+    def noise_scale(self, value: float | None = None) -> float:
+        """``value`` (default: ``inference_noise_scale``), checked to lie in [0, 1]."""
+        scale = self.inference_noise_scale if value is None else float(value)
+        if not 0.0 <= scale <= 1.0:
+            raise ValueError(f"noise_scale must be in [0, 1], got {scale}")
+        return scale
     time_embed_scale: float = 1000.0  # eta in [0, 1] scaled before the sinusoidal embedding
     deploy_delay: int = 4
     deploy_keep_steps: int = 12  # of 32 predicted steps, keep 12: 4 prefix + 8 executed

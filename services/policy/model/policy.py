@@ -193,10 +193,7 @@ class EgoSteerPolicy(nn.Module):
         B = kv.batch_size
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
-            scale = fcfg.inference_noise_scale if noise_scale is None else float(noise_scale)
-            if not 0.0 <= scale <= 1.0:
-                raise ValueError(f"noise_scale must be in [0, 1], got {scale}")
-            noise = scale * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
+            noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
         noise = noise.to(dev, torch.float32)
         if prefix is not None:
             prefix = prefix.to(dev, torch.float32)

@@ -29,13 +29,8 @@ def place_in_hand(world: World, obj: str, side: str, half_height: float) -> None
 
 
 def close_hand(world: World, side: str) -> None:
-    from shared import robot
-
-    for j, v in zip(robot.HAND_JOINT_NAMES[side], rm.HAND_CLOSED, strict=True):
+    for j, v in rm.hand_joint_values(side, rm.HAND_CLOSED).items():
         world.set_joint_q(j, v)
-    for f in ("index", "middle", "ring", "little"):
-        world.set_joint_q(f"{side}_hand_{f}_distal", rm.HAND_CLOSED[2] * rm.FINGER_COUPLING)
-    world.set_joint_q(f"{side}_hand_thumb_distal", rm.HAND_CLOSED[1] * rm.THUMB_COUPLING)
 
 
 class _SingleObjectTask(Task):

@@ -40,17 +40,11 @@ def _hand_samples(ex: Expert, side: str, q: np.ndarray) -> tuple[np.ndarray, np.
         return hit
     import mujoco
 
-    from shared import robot
-
     m = ex.sim.model
     d = mujoco.MjData(m)
     d.qpos[:] = ex.sim.data.qpos
-    for jn, v in zip(robot.HAND_JOINT_NAMES[side], q, strict=True):
+    for jn, v in rm.hand_joint_values(side, q).items():
         d.qpos[m.joint(jn).qposadr[0]] = v
-    for f in ("index", "middle", "ring", "little"):  # the coupled distal joints
-        prox = float(q[2 + ("index", "middle", "ring", "little").index(f)])
-        d.qpos[m.joint(f"{side}_hand_{f}_distal").qposadr[0]] = prox * rm.FINGER_COUPLING
-    d.qpos[m.joint(f"{side}_hand_thumb_distal").qposadr[0]] = float(q[1]) * rm.THUMB_COUPLING
     mujoco.mj_kinematics(m, d)
     hb = m.body(f"{side}_hand").id
     R_f, p_f = d.xmat[hb].reshape(3, 3), d.xpos[hb]
