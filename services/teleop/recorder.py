@@ -1,7 +1,8 @@
 """The recorder's library core: one task attempt -> one episode in the unified format. No bus here.
 
 Robot episodes are the curated episodes' format (``services.curation.episode_format``: head-camera
-RGB as ``rgb.mp4``, ``intrinsics.npy``, ``t_c_w.npy``, world-frame ``state.npy`` and ``action.npy``,
+RGB as ``rgb.mp4``, ``intrinsics.npy``, ``t_c_w.npy``, world-frame ``state.npy`` (measured) and
+``action.npy`` (the commanded 48-D target at each frame, the same numbers as ``command.npy``),
 ``timestamps.npy``, ``depth.npy``) plus members only a robot has, added beside them in the same
 WebDataset sample rather than by changing that file:
 
@@ -213,7 +214,13 @@ class EpisodeRecorder:
             self.last = None
             return None
         state = np.stack(r["state"])
-        action = np.concatenate([state[1:], state[-1:]], axis=0)  # action[t] = state[t+1]
+        # A robot's action is what the control stack was told to do at t (commanded wrists and the
+        # fingertips of the commanded hand joints), as LeRobot and openpi record it; human video has
+        # no command, so there action[t] = state[t+1]. The measured next state is not a usable
+        # target here: a closed hand stops against the object and a pulled handle lags the wrist, so
+        # replaying measured states as targets drops the grip force (replayed through the policy path,
+        # 6/24 demonstrations of the six recipe tasks succeed with measured states, 19/24 with commands).
+        action = np.stack(r["command"])
         head = [x for x in r["head_rgb"] if x is not None]
         chest = [x for x in r["chest_rgb"] if x is not None]
         hd = [x for x in r["head_depth"] if x is not None]

@@ -37,7 +37,37 @@ def test_episode_has_every_stream_at_30hz(recorded):
     assert ep.joint_position.shape == (T, 26) and ep.joint_target.shape == (T, 26)
     assert ep.command.shape == (T, 48) and ep.intervention.shape == (T,) and not ep.intervention.any()
     assert ep.episode.instructions and ep.robot["success"] is True
-    assert np.allclose(ep.episode.action[:-1], ep.episode.state[1:])
+    # a robot's action is its command (the measured next state lags it and loses the grip force)
+    assert np.allclose(ep.episode.action, ep.command, atol=1e-5)
+    assert not np.allclose(ep.episode.action[:-1], ep.episode.state[1:], atol=1e-3)
+
+
+def test_recorded_actions_replayed_as_policy_chunks_redo_the_task(recorded):
+    """What a perfect imitation of the recorded actions would do: drive the policy path with them.
+
+    The training target of a chunk at frame t is ``action[t:t+32]`` (relative to the state at t);
+    executed as absolute chunks through the arbiter's RTC executor at delay 4 and the controller's
+    fingertip retargeting, they must press the button again on the same seed.
+    """
+    from shared.layout import change_frame
+
+    for seed, ep in enumerate(recorded[1]):
+        _replay(ep, seed, change_frame(ep.episode.action, ep.episode.T_c_w[0]))
+
+
+def _replay(ep, seed, cam):
+    from services.teleop.policy_drivers import FunctionPolicy
+
+    def chunk(step, state, prefix):
+        a = cam[np.minimum(np.arange(step, step + 32), len(cam) - 1)].copy()
+        a[: len(prefix)] = prefix  # the committed prefix is executed as sent
+        return a
+
+    st = RobotStack(image_size=None, policy=FunctionPolicy(chunk, latency_steps=4))
+    r = st.run_episode("press_button", seed, driver="policy", max_time=len(cam) / 30 + 2.0)
+    assert r.success, r.reason
+    ex = r.status["arbiter"]["executor"]
+    assert ex["bad_chunks"] == 0 and ex["idle_ticks"] == 0
 
 
 def test_shard_reads_back_with_webdataset(recorded):
