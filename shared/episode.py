@@ -300,10 +300,11 @@ def read_shard(path: str, decode_rgb: bool = False) -> Iterator[Episode]:
 def training_chunk(ep: Episode, t: int, h: int = CHUNK_HORIZON) -> tuple[np.ndarray, np.ndarray]:
     """(state at t in camera frame c_t (48,), relative action chunk (h, 48)) per DESIGN.md section 3.
 
-    Future states past the episode end repeat the last one.
+    The chunk is ``action[t:t+h]``: the next states of a human episode (``action[t] = state[t+1]``),
+    the commanded targets of a robot episode. Steps past the episode end repeat the last action.
     """
-    idx = np.minimum(np.arange(t + 1, t + 1 + h), len(ep) - 1)
+    idx = np.minimum(np.arange(t, t + h), len(ep) - 1)
     Tc = ep.T_c_w[t]
     s_t = change_frame(ep.state[t], Tc)
-    fut = change_frame(ep.state[idx], Tc)
+    fut = change_frame(ep.action[idx], Tc)
     return s_t, to_relative(s_t, fut)
