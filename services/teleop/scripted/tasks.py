@@ -548,7 +548,8 @@ def press_button(ex: Expert) -> Script:
 
 
 def close_laptop(ex: Expert) -> Script:
-    """Come down behind the open lid's top edge, then ride the lid shut with the flat hand.
+    """Come down behind the open lid's top edge, then ride the lid shut with the flat hand (a lid
+    open past upright is first hooked over its top edge and pulled toward the body, ``_hook_lid``).
 
     The hand is placed against the lid's outer face with the fingers pointing along it toward the
     hinge; it then rotates rigidly with the lid about the hinge axis, pulling the lid toward the
@@ -560,6 +561,11 @@ def close_laptop(ex: Expert) -> Script:
     ax, ay, az = Rb[:, 0], Rb[:, 1], Rb[:, 2]
     L = 0.16
     phi0 = float(g["angle"])
+    if phi0 > np.pi / 2 + 0.05:
+        # open past upright: first hook the fingers over the top edge and pull it toward the body
+        yield from _hook_lid(ex, hinge, ax, ay, az, L, phi0)
+        g = ex.refresh()["goal"]
+        phi0 = float(g["angle"])
     phi_end = ex.uniform(0.25, 0.4)
 
     def hand_at(side: str, phi: float, reach: float, gap: float, turn: float = 0.0) -> np.ndarray:
@@ -604,6 +610,55 @@ def close_laptop(ex: Expert) -> Script:
     yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
     yield from ex.until(lambda: float(ex.refresh()["goal"]["angle"]) < 0.1, 1.5)
     yield from hold(ex, 0.5)
+
+
+#: fingers curled to a hook (about 60 deg at both joints), thumb open on the back of the hand
+HOOK = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+
+
+def _hook_lid(ex: Expert, hinge: np.ndarray, ax: np.ndarray, ay: np.ndarray, az: np.ndarray, L: float,
+              phi0: float) -> Script:
+    """A lid open past upright: the palm comes down flat just above its top edge, fingers pointing
+    out over the edge (away from the body); the fingers curl down behind the lid and the hand,
+    rotating rigidly with the lid about the hinge, pulls it toward the body to well short of upright.
+    A hand laid flat on the outer face would have to reach far behind a leaning lid (and, coming
+    from the front, runs into it)."""
+    phi_mid = ex.uniform(1.05, 1.15)
+
+    def hook_at(phi: float, lat: float, up: float = 0.0) -> np.ndarray:
+        along = -np.cos(phi) * ax + np.sin(phi) * az  # hinge -> top edge
+        normal = np.sin(phi) * ax + np.cos(phi) * az  # the lid's outer face
+        R = hand_frame(normal, along)  # fingers out over the edge, palm toward the edge
+        # the knuckles 7 cm past the outer face, the palm 1.4 cm above the top edge (the curled
+        # fingers then lie ~1 cm behind the outer face, their tips ~6 cm down the lid)
+        p = hinge + along * (L + 0.03 + up) - normal * 0.073 + ay * lat
+        return make_transform(R, p)
+
+    best = None
+    for side in ("left", "right"):
+        s = 1.0 if side == "left" else -1.0
+        for lat in (0.0, 0.04, -0.04, 0.07, -0.07):
+            e = (ex.reach_error(side, hook_at(phi0, s * lat, 0.06))
+                 + ex.reach_error(side, hook_at(phi0, s * lat))
+                 + ex.reach_error(side, hook_at(phi_mid, s * lat)))
+            if best is None or e < best[0]:
+                best = (e, side, s * lat)
+    assert best is not None
+    _, side, lat = best
+    yield from park(ex, other(side))
+    high = hook_at(phi0, lat, 0.06)
+    high[2, 3] += 0.03
+    yield from ex.move(side, high, hand=OPEN)
+    yield from ex.hesitate()
+    yield from ex.move(side, hook_at(phi0, lat), scale=0.5)
+    yield from ex.hand_to(side, HOOK)
+    for phi in np.linspace(phi0, phi_mid, 12):
+        yield from ex.move(side, hook_at(float(phi), lat), duration=0.12)
+    yield from ex.wait(0.2)
+    yield from ex.hand_to(side, OPEN)
+    up = ex.wrist[side].copy()
+    up[:3, 3] += (-np.cos(phi_mid) * ax + np.sin(phi_mid) * az) * 0.05
+    yield from ex.move(side, up, scale=0.6)
 
 
 def open_drawer(ex: Expert) -> Script:
