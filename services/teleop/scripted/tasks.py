@@ -781,26 +781,45 @@ def upright_bottle(ex: Expert) -> Script:
 
 
 def side_grasp(ex: Expert, side: str, centre: np.ndarray, radius: float, *, fingers_first: bool = True) -> np.ndarray:
-    """Wrist pose of a side grasp: palm facing ``centre`` horizontally, fingers level around it."""
+    """Wrist pose of a side grasp: palm facing ``centre`` horizontally, fingers level around it.
+
+    The palm faces the cup from where the wrist is, turned as the arm reaches best. If that puts the
+    thumb below the palm, the hand is instead turned thumb up, fingers pointing away from the
+    shoulder (the comfortable heading), turned as the arm reaches best. With the thumb down the open
+    thumb points at the table (~9 cm out from the palm's middle) and the grasp pushed the cup away
+    or knocked it over in 8 of the 10 thumb-down seeds of 50 (seeds 28, 32: the thumb pad on the cup
+    as it tipped). The comfortable thumb-up heading for every seed gave 32 of 50 instead of 38
+    (seed 2: the hand, coming in from the cup's outer side, lifted the bowl there)."""
+
+    def candidates(u: np.ndarray, turns: tuple[float, ...], ups: tuple[float, ...]) -> list[np.ndarray]:
+        out = []
+        for turn in turns:
+            uu = axis_angle_to_matrix([0.0, 0.0, 1.0], turn) @ u
+            for up in ups:
+                x = -uu  # back of the hand away from the object
+                y = np.array([0.0, 0.0, up])
+                z = np.cross(x, y)
+                R = np.stack([x, y, z], axis=-1)
+                gp = np.asarray(rm.grasp_point(radius))
+                F = make_transform(R, centre - R @ gp)
+                out.append(ex.flange_to_wrist(F))
+        return out
+
     sh_xy = ex.robot_wrist(side)[:2, 3]
     u = np.array([centre[0] - sh_xy[0], centre[1] - sh_xy[1], 0.0])
     u /= np.linalg.norm(u)
-    cands = []
-    for turn in (0.0, 0.35, -0.35, 0.7, -0.7):
-        uu = axis_angle_to_matrix([0.0, 0.0, 1.0], turn) @ u
-        for up in (1.0, -1.0):
-            x = -uu  # back of the hand away from the object
-            y = np.array([0.0, 0.0, up])
-            z = np.cross(x, y)
-            R = np.stack([x, y, z], axis=-1)
-            gp = np.asarray(rm.grasp_point(radius))
-            F = make_transform(R, centre - R @ gp)
-            cands.append(ex.flange_to_wrist(F))
-    return ex.most_reachable(side, cands)
+    ts = rm.thumb_sign(side)
+    G = ex.most_reachable(side, candidates(u, (0.0, 0.35, -0.35, 0.7, -0.7), (1.0, -1.0)))
+    if G[2, 1] * ts > 0:  # the thumb (wrist +y for a left hand, -y for a right one) is up
+        return G
+    h = grasp_heading(side, centre[:2])
+    u = ts * np.array([np.sin(h), -np.cos(h), 0.0])  # fingers along h with the thumb up
+    return ex.most_reachable(side, candidates(u, (0.0, 0.3, -0.3, 0.6, -0.6, 0.9, -0.9), (ts,)))
 
 
 def pour_into_bowl(ex: Expert) -> Script:
     """Side-grasp the cup, carry it over the bowl, tip it out away from the palm, set it back upright."""
+    TIP = 2.2
     cup = ex.info["roles"]["target"]
     side = task_side(ex, cup)
     yield from park(ex, other(side))
@@ -841,7 +860,7 @@ def pour_into_bowl(ex: Expert) -> Script:
         cy = Wy.copy()
         cy[:3, 3] += tc - c_now
         zf_y = cy[:3, 2]
-        a_y = max((2.2, -2.2), key=lambda a: float(np.dot(axis_angle_to_matrix(zf_y, a) @ (Rz @ cupax), out_y)))
+        a_y = max((TIP, -TIP), key=lambda a: float(np.dot(axis_angle_to_matrix(zf_y, a) @ (Rz @ cupax), out_y)))
         Ra = axis_angle_to_matrix(zf_y, a_y)
         tipped = make_transform(Ra @ cy[:3, :3], tc + Ra @ (cy[:3, 3] - tc))
         e = ex.reach_error(side, cy) + ex.reach_error(side, tipped) + 0.002 * abs(yaw)
@@ -853,7 +872,7 @@ def pour_into_bowl(ex: Expert) -> Script:
     yield from ex.move(side, carry, scale=0.6)
     zf = ex.robot_wrist(side)[:3, 2]
     cupax = ex.rot(cup)[:, 2]
-    ang = max((2.2, -2.2), key=lambda a: float(np.dot(axis_angle_to_matrix(zf, a) @ cupax, out)))
+    ang = max((TIP, -TIP), key=lambda a: float(np.dot(axis_angle_to_matrix(zf, a) @ cupax, out)))
     centre = ex.pos(cup) + ex.rot(cup)[:, 2] * 0.042
     yield from rotate_about(ex, side, centre, zf, ang, steps=14, step_time=0.12)
     yield from ex.wait(1.0)
