@@ -819,7 +819,10 @@ def side_grasp(ex: Expert, side: str, centre: np.ndarray, radius: float, *, fing
 
 def pour_into_bowl(ex: Expert) -> Script:
     """Side-grasp the cup, carry it over the bowl, tip it out away from the palm, set it back upright."""
-    TIP = 2.2
+    # tip angle (rad): at 2.2 (126 deg) a ball can rest against the thumb pad, which lies over the
+    # cup's mouth in this grasp, and stay in (seeds 1, 11); 50 seeds: 2.2 -> 43, 2.4 -> 45,
+    # 2.6 -> 47, 2.8 -> 46
+    TIP = 2.6
     cup = ex.info["roles"]["target"]
     side = task_side(ex, cup)
     yield from park(ex, other(side))
