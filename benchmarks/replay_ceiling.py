@@ -29,19 +29,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def replay(task: str, seed: int, cam_targets, latency: int = 4):
-    import numpy as np
-
-    from services.teleop.policy_drivers import FunctionPolicy
+    from services.teleop.policy_drivers import replay_policy
     from services.teleop.stack import RobotStack
 
-    L = len(cam_targets)
-
-    def chunk(step: int, state, prefix):
-        a = cam_targets[np.minimum(np.arange(step, step + 32), L - 1)].copy()
-        a[: len(prefix)] = prefix  # the prefix is what the robot is already executing
-        return a
-
-    stack = RobotStack(image_size=None, policy=FunctionPolicy(chunk, latency_steps=latency))
+    stack = RobotStack(image_size=None, policy=replay_policy(cam_targets, latency_steps=latency))
     return stack.run_episode(task, seed, driver="policy")
 
 

@@ -6,7 +6,8 @@ thinks) and the chunk is *delivered* ``latency_steps`` action steps later, so th
 exactly the deployment timing (the paper's d = 4) however fast or slow the CPU is.
 
 - :class:`FunctionPolicy`: any ``fn(step, state, prefix) -> (h, 48)`` absolute chunk (tests, scripted
-  baselines);
+  baselines); :func:`replay_policy`: a recorded target series sent back as chunks (the ceiling of
+  imitation, ``benchmarks/replay_ceiling.py``);
 - :class:`RuntimePolicy`: a :class:`services.policy.runtime.PolicyRuntime` (the served model, no bus),
   fed the cameras at 30 Hz by the stack (``observe``) on simulated time.
 - Over the bus: :class:`services.teleop.arbiter_service.BusPolicy` (PolicyClient).
@@ -61,6 +62,20 @@ class FunctionPolicy(_Delayed):
     def request(self, req: ChunkRequest, state: np.ndarray, t: float) -> None:
         self.counts["requests"] += 1
         self._push(req.step, (req.step, np.asarray(self.fn(req.step, state, req.prefix), dtype=np.float64)))
+
+
+def replay_policy(targets: np.ndarray, latency_steps: int = 4, horizon: int = 32) -> FunctionPolicy:
+    """What a perfect imitation of ``targets`` ((T, 48) absolute, camera frame, one per action step)
+    would send: ``targets[s:s+horizon]`` at a request for step s (the last repeats past the end), with
+    the committed prefix kept as the robot is already executing it."""
+    cam = np.asarray(targets, dtype=np.float64)
+
+    def chunk(step: int, state: np.ndarray, prefix: np.ndarray) -> np.ndarray:
+        a = cam[np.minimum(np.arange(step, step + horizon), len(cam) - 1)].copy()
+        a[: len(prefix)] = prefix
+        return a
+
+    return FunctionPolicy(chunk, latency_steps=latency_steps)
 
 
 class RuntimePolicy(_Delayed):

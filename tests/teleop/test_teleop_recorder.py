@@ -56,14 +56,9 @@ def test_recorded_actions_replayed_as_policy_chunks_redo_the_task(recorded):
 
 
 def _replay(ep, seed, cam):
-    from services.teleop.policy_drivers import FunctionPolicy
+    from services.teleop.policy_drivers import replay_policy
 
-    def chunk(step, state, prefix):
-        a = cam[np.minimum(np.arange(step, step + 32), len(cam) - 1)].copy()
-        a[: len(prefix)] = prefix  # the committed prefix is executed as sent
-        return a
-
-    st = RobotStack(image_size=None, policy=FunctionPolicy(chunk, latency_steps=4))
+    st = RobotStack(image_size=None, policy=replay_policy(cam, latency_steps=4))
     r = st.run_episode("press_button", seed, driver="policy", max_time=len(cam) / 30 + 2.0)
     assert r.success, r.reason
     ex = r.status["arbiter"]["executor"]
