@@ -423,9 +423,9 @@ def pack_two_objects(ex: Expert) -> Script:
         # 1 cm 39): fixed seeds 8, 9, 13, 25, 41, 45, broke 2, 4, 14, 17, 34. Balls in the WRAP: in
         # CLOSED 17 of the 19 carries that lost the object were balls squeezed out toward the palm
         # (the ball then lands on or by the box and the re-grasp shoves the box); 50 seeds: 42 -> 45
-        hand = WRAP if is_ball(ex, name) else CLOSED
-        yield from pick_and_place(ex, side, name, goal, hand=hand, lift=0.12, above=0.05, lean=True,
-                                  depth=0.0 if is_ball(ex, name) else 0.005)
+        ball = is_ball(ex, name)
+        yield from pick_and_place(ex, side, name, goal, hand=WRAP if ball else CLOSED, lift=0.12, above=0.05,
+                                  lean=True, depth=0.0 if ball else 0.005)
         yield from park(ex, side, dx=-0.04, dy=0.08)
     yield from hold(ex, 1.5)
 
