@@ -1021,7 +1021,19 @@ def wipe_stain(ex: Expert) -> Script:
 
 
 def insert_peg(ex: Expert) -> Script:
-    """Grasp the peg high, carry it over the hole, square it up with the hole, lower it in, let go."""
+    """Grasp the peg high, carry it over the hole turned onto the hole's faces, lower it in as it
+    hangs in the hand (bottom face centred over the hole), let go.
+
+    The peg is held in the ``WRAP`` (fingers 1.1 rad), not the full CLOSED wrap: fully curled, the
+    pads press the peg's lower half back toward the wrist against the thumb and the palm on its top
+    corner, and it kept turning in the hand (grasped palm level and held still after the lift, its
+    tilt grew 8-18 deg in 2.5 s with CLOSED, 0-4 deg with the WRAP; seeds 0-5, measured). Either grasp holds the peg like a
+    stiff pivot: turning the hand turns the peg about half as much (seed 45: the fingers 14 deg
+    further up, the peg 7 deg straighter), so squaring the last 5-10 deg of lean took the fingers
+    17-35 deg upward, which stretched the arm straight (elbow at 2-8 deg, seeds 0, 11, 30) or put the
+    forearm on the table keep-off (seeds 30, 45) a few cm above the hole. The carry turns the peg
+    upright once (19-25 deg of lean after the lift, 0-13 deg left); the rest is left to the hole: its 4 mm
+    clearance takes a peg leaning that much, and the walls straighten it in the compliant grasp."""
     holder = ex.info["roles"]["receptacle"]
     side = task_side(ex, "peg")
     yield from park(ex, other(side))
@@ -1030,7 +1042,7 @@ def insert_peg(ex: Expert) -> Script:
     for _ in range(3):
         if ex.time_left() < 6.0:
             return
-        if not (yield from grasp(ex, side, "peg", lift=0.14, hand=CLOSED, depth=-0.6 * ph, attempts=1)):
+        if not (yield from grasp(ex, side, "peg", lift=0.14, hand=WRAP, depth=-0.6 * ph, attempts=1)):
             yield from ex.move_by(side, (0.0, 0.0, 0.03))
             continue
         hole = np.asarray(g["hole_center"], dtype=np.float64)  # top centre of the hole
@@ -1059,17 +1071,33 @@ def insert_peg(ex: Expert) -> Script:
         if not (yield from ex.move(side, ex.wrist_for_object(side, "peg", top + [0.0, 0.0, 0.04], R_w), scale=0.6,
                                    abort=slipped)):
             continue
-        # square the peg up over the hole while watching it, then lower it in, still servoing
-        yield from ex.servo_object(side, "peg", top, best, 1.2)
+        # hold the peg as it hangs now (no further squaring, see above) and centre its bottom face
+        # over the hole while watching it, then lower it in, still servoing
+        R_peg = ex.rot("peg")
+        k = int(np.argmax(np.abs(R_peg[2])))
+        lean = R_peg[:, k] * np.sign(R_peg[2, k]) * ph  # bottom face centre -> peg centre
+        lean[2] = 0.0
+        yield from ex.servo_object(side, "peg", top + lean, R_peg, 1.2)
         # only the tip goes in under control (the curled fingertips must stay above the holder's
         # walls); released there, the peg slides down the 4 mm-clearance hole on its own
         depth_goal = hole[2] - 0.032 + ph
         for z in np.linspace(top[2], depth_goal, 8):
-            yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], z]), best, 0.25, gain=0.3)
-        yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], depth_goal]), best, 0.4, gain=0.3)
-        yield from release(ex, side, 0.1)
+            yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], z]) + lean, R_peg, 0.25, gain=0.3)
+        yield from ex.servo_object(side, "peg", np.array([hole[0], hole[1], depth_goal]) + lean, R_peg, 0.4, gain=0.3)
+        yield from _let_go_of_peg(ex, side)
         yield from hold(ex, 1.5)
         return
+
+
+def _let_go_of_peg(ex: Expert, side: str) -> Script:
+    """Open the whole hand, thumb swung back alongside the palm, and let the peg slide down before
+    lifting away. The closing fingers push the peg ~2.5 cm nearer the wrist than the grasp aimed, so
+    the usual release (fingers first, then back to the opposed pre-grasp thumb) drove the thumb pad
+    into the peg: it pressed the peg against the hole's wall (~3 -> 14 N), stopped there (flex 1.26
+    of the commanded 0), and the lifting hand pulled the peg out again (seeds 5, 6, 12, 19, 29)."""
+    yield from ex.hand_to(side, OPEN, 0.5)
+    yield from ex.wait(0.3)
+    yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.5)
 
 
 def _peg_target(Rt: np.ndarray, k: int, flip: float) -> np.ndarray:
