@@ -1090,12 +1090,17 @@ def insert_peg(ex: Expert) -> Script:
 
 
 def _let_go_of_peg(ex: Expert, side: str) -> Script:
-    """Open the whole hand, thumb swung back alongside the palm, and let the peg slide down before
-    lifting away. The closing fingers push the peg ~2.5 cm nearer the wrist than the grasp aimed, so
-    the usual release (fingers first, then back to the opposed pre-grasp thumb) drove the thumb pad
-    into the peg: it pressed the peg against the hole's wall (~3 -> 14 N), stopped there (flex 1.26
-    of the commanded 0), and the lifting hand pulled the peg out again (seeds 5, 6, 12, 19, 29)."""
-    yield from ex.hand_to(side, OPEN, 0.5)
+    """Fingers open first, then the thumb swings back alongside the palm (``OPEN``); the peg slides
+    down before the hand lifts away. The closing fingers push the peg ~2.5 cm nearer the wrist than
+    the grasp aimed, so going back to the opposed pre-grasp thumb (the usual release) drove the thumb
+    pad into the peg: it pressed the peg against the hole's wall (~3 -> 14 N), stalled (flex 1.26 of
+    the commanded 0), and the lifting hand pulled the peg out again (seeds 5, 6, 12, 19, 29). Opening
+    fingers and thumb at once, the thumb swinging back while the fingers still held the peg tipped a
+    peg 2.5 cm in from 4 to ~30 deg, where it jammed (seeds 64, 87, 88; measured)."""
+    q = ex.hand[side].copy()
+    q[2:] = 0.0
+    yield from ex.hand_to(side, q, 0.4)
+    yield from ex.hand_to(side, OPEN, 0.4)
     yield from ex.wait(0.3)
     yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.5)
 
