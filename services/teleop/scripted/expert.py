@@ -158,6 +158,11 @@ class Expert:
 
         return cond
 
+    def geom_position(self, geom: str) -> np.ndarray:
+        """World position of a named geom (e.g. a finger pad): where the operator sees it."""
+        w = self.sim.world
+        return w.data.geom_xpos[w.model.geom(geom).id].copy()
+
     def robot_wrist(self, side: str) -> np.ndarray:
         return self.sim.gt.wrist_pose(self.sim.data, side)
 

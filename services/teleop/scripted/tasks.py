@@ -728,56 +728,159 @@ def rotate_about(ex: Expert, side: str, point: np.ndarray, axis: np.ndarray, ang
         yield from ex.move(side, W, duration=step_time)
 
 
+# upright_bottle: the hand pinches the lying bottle from above, palm on it (2 cm lower than the
+# usual top grasp: no room for the bottle to roll in the hand as the fingers close)
+_UB_PALM_DOWN = 0.02
+#: where along the bottle the hand may grasp (centre + k * half height toward the cap); the
+#: first is preferred: near the shoulder the hand sets the bottle's tilt with the base on the table
+_UB_GRASP_ALONG = (0.5, 0.0, -0.4)
+#: headings off square across the bottle (rad): a bottle pointing straight away from the shoulder
+#: has both square headings out of the wrist's range (5-14 cm reach error at the grasp, measured)
+_UB_HEADING_SLACK = (0.0, 0.3, -0.3, 0.5, -0.5)
+#: swings about the base end before the tip-up (rad): planned, and the small correction after the
+#: close (the fingers turn the bottle by up to ~40 deg as they close)
+_UB_TURNS = np.radians([0.0, 45.0, -45.0, 70.0, -70.0, 95.0, -95.0, 120.0, -120.0])
+_UB_FIXES = (0.0, 0.35, -0.35, 0.7, -0.7)
+
+
+def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -> tuple[np.ndarray, float, float]:
+    """Choose the grasp and the swing on the table for tipping a lying bottle up about its base.
+
+    Candidates: top grasps across the bottle at a few places along it and headings, each after
+    swinging the bottle about its base end by ``turn`` first (0 when the cap already points where
+    the tip-up can reach: the hand would end up behind the bottle otherwise). Cost: the arm's reach
+    error at the grasp, after the swing and at the end of the tip-up, plus a little per radian of
+    swing and of heading off square. Returns (grasp wrist pose, turn, grasp place along the axis)."""
+    axis = ex.rot(bottle)[:, 2]
+    psi = float(np.arctan2(axis[1], axis[0]))
+    a0 = np.array([np.cos(psi), np.sin(psi), 0.0])
+    c0 = ex.pos(bottle)
+    base = c0 - a0 * hh
+    base[2] = TABLE_Z
+    z = np.array([0.0, 0.0, 1.0])
+    best, best_cost = (np.eye(4), 0.0, 0.0), np.inf
+    for along in _UB_GRASP_ALONG:
+        for heading in [psi + s * np.pi / 2 + d for s in (1.0, -1.0) for d in _UB_HEADING_SLACK]:
+            p, R = top_grasp_flange_pose(c0 + a0 * along * hh, radius - _UB_PALM_DOWN, heading)
+            G = ex.flange_to_wrist(make_transform(R, p))
+            e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
+                  + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
+            for turn in _UB_TURNS:
+                e = e0 + 0.02 * abs(turn)
+                if e > best_cost:
+                    continue
+                Rz = axis_angle_to_matrix(z, turn)
+                T = G.copy()
+                T[:3, :3] = Rz @ G[:3, :3]
+                T[:3, 3] = base + Rz @ (G[:3, 3] - base)
+                if turn != 0.0:
+                    e += ex.reach_error(side, T)
+                if e > best_cost:
+                    continue
+                e += ex.reach_error(side, _tip_motion(Rz @ axis, base + Rz @ (c0 - base), hh, radius, T)[3])
+                if e < best_cost:
+                    best, best_cost = (G, float(turn), along), e
+    return best
+
+
+def _tip_motion(u: np.ndarray, p: np.ndarray, hh: float, radius: float,
+                W: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """The tip-up of a bottle lying along ``u`` (cap direction) with centre ``p``, held at wrist
+    pose ``W``: (pivot: the base's lowest rim point on the table, axis, angle, final wrist pose)."""
+    z = np.array([0.0, 0.0, 1.0])
+    down = -z + u * u[2]
+    pivot = p - u * hh + radius * down / max(float(np.linalg.norm(down)), 1e-9)
+    pivot[2] = TABLE_Z
+    n = np.cross(u, z)
+    n /= max(float(np.linalg.norm(n)), 1e-9)
+    tip = float(np.arccos(np.clip(u[2], -1.0, 1.0)))
+    Rq = axis_angle_to_matrix(n, tip)
+    E = np.eye(4)
+    E[:3, :3] = Rq @ W[:3, :3]
+    E[:3, 3] = pivot + Rq @ (W[:3, 3] - pivot)
+    return pivot, n, tip, E
+
+
 def upright_bottle(ex: Expert) -> Script:
-    """Grasp the lying bottle across its body, lift it, roll the wrist until the cap points up, set it down."""
+    """Tip the lying bottle up about the rim of its base, as a person stands a fallen bottle up.
+
+    The hand pinches the bottle from above, palm on it, and lifts the cap end through a quarter
+    turn while the base stays on the table, rolling the wrist from palm-down to palm-forward
+    (carrying it and rolling the wrist in the air was out of the arm's reach: 2/50). A cap pointing
+    back at the robot would put the hand behind the standing bottle, so the bottle is first swung
+    round on the table about its base end, in the same grip. It is never let go lying down: a
+    lying cylinder rolls away at the slightest push (25 cm after one release, measured). Then the
+    hand, watching the bottle, sets it down and straightens it over its base, and lets go on the
+    thumb's side: the opposed thumb stays pressed on the bottle when the hand opens and, drawn
+    straight back, tipped it over."""
     bottle = ex.info["roles"]["target"]
     side = task_side(ex, bottle)
     yield from park(ex, other(side))
     radius, hh = (float(v) for v in ex.obj(bottle)["size"])
+    z = np.array([0.0, 0.0, 1.0])
     for _ in range(3):
-        if ex.time_left() < 6.0:
+        if ex.time_left() < 8.0:
             return
-        axis = ex.rot(bottle)[:, 2]
-        psi = float(np.arctan2(axis[1], axis[0]))
-        want = grasp_heading(side, ex.pos(bottle)[:2])
-        heading = min((psi + np.pi / 2, psi - np.pi / 2), key=lambda h: abs((h - want + np.pi) % (2 * np.pi) - np.pi))
-        c = ex.pos(bottle) - axis * 0.012  # a little toward the base, away from the neck
-        p, R = top_grasp_flange_pose(c, radius, heading)
-        G = ex.flange_to_wrist(make_transform(R, p))
+        G, turn, along = _tip_up_plan(ex, side, bottle, radius, hh)
         pre = G.copy()
         pre[2, 3] += ex.uniform(*ex.style.approach_height)
         yield from ex.move(side, pre, hand=PREGRASP)
         yield from ex.hesitate()
         yield from ex.move(side, G, scale=0.5)
-        yield from ex.hand_to(side, CLOSED)
+        yield from ex.hand_to(side, PINCH)
         yield from ex.wait(0.1)
-        z0 = float(ex.pos(bottle)[2])
-        up = G.copy()
-        up[2, 3] += 0.17
-        yield from ex.move(side, up, scale=0.6)
-        if not lifted(ex, side, bottle, z0, 0.08):
-            yield from ex.hand_to(side, PREGRASP, 0.3)
-            yield from ex.move_by(side, (0.0, 0.0, 0.05))
-            continue
-        # roll about the finger axis by a quarter turn, the way that brings the cap up
-        zf = ex.robot_wrist(side)[:3, 2]
-        cap = ex.rot(bottle)[:, 2]
-        ang = max((np.pi / 2, -np.pi / 2), key=lambda a: (axis_angle_to_matrix(zf, a) @ cap)[2])
-        slipped = ex.dropped(side, bottle)
-        yield from rotate_about(ex, side, ex.pos(bottle), zf, ang, steps=10, step_time=0.1)
-        if slipped():
-            continue
-        R_up = ex.upright_wrist(side, bottle)
-        goal = ex.pos(bottle).copy()
-        goal[2] = TABLE_Z + hh + 0.006
-        hover = ex.wrist_for_object(side, bottle, goal + [0.0, 0.0, 0.05], R_up)
-        yield from ex.move(side, hover, scale=0.6)
-        down = ex.wrist_for_object(side, bottle, goal, R_up)
-        yield from ex.move(side, down, scale=0.3)
-        yield from ex.wait(0.15)
-        yield from release(ex, side, 0.08)
-        yield from hold(ex, 1.5)
-        return
+        if turn != 0.0:
+            # swing the cap end round, the base end sliding on the table as the pivot: the grip
+            # only pushes (turned about the grip, the base's friction twisted the bottle out of it)
+            b = ex.pos(bottle) - ex.rot(bottle)[:, 2] * hh
+            yield from ex.move_by(side, (0.0, 0.0, 0.01), scale=0.5)
+            yield from rotate_about(ex, side, b, z, turn, steps=14, step_time=0.12)
+            yield from ex.move_by(side, (0.0, 0.0, -0.009), scale=0.5)
+        # tip it up about how it lies now; if that would end out of reach, swing it a little first
+        u, p_b = ex.rot(bottle)[:, 2], ex.pos(bottle)
+        b = p_b - u * hh
+        b[2] = TABLE_Z
+        fix, fix_cost = 0.0, np.inf
+        for f in _UB_FIXES:
+            Rz = axis_angle_to_matrix(z, f)
+            W = ex.wrist[side].copy()
+            W[:3, :3] = Rz @ W[:3, :3]
+            W[:3, 3] = b + Rz @ (W[:3, 3] - b)
+            e = ex.reach_error(side, _tip_motion(Rz @ u, b + Rz @ (p_b - b), hh, radius, W)[3]) + 0.01 * abs(f)
+            if e < fix_cost:
+                fix, fix_cost = f, e
+            if f == 0.0 and e < 0.01:
+                break
+        if fix != 0.0:
+            yield from rotate_about(ex, side, b, z, fix, steps=8, step_time=0.12)
+            u, p_b = ex.rot(bottle)[:, 2], ex.pos(bottle)
+        pivot, n, tip, _ = _tip_motion(u, p_b, hh, radius, ex.wrist[side])
+        yield from rotate_about(ex, side, pivot, n, tip, steps=16, step_time=0.2)
+        yield from ex.wait(0.2)
+        # watch it: set it down (the grip may have lifted it) and move the hand over the base
+        lever = (1.0 + along) * hh
+        for _ in range(6):
+            u = ex.rot(bottle)[:, 2]
+            gap = float(ex.pos(bottle)[2] - u[2] * hh - TABLE_Z)
+            if gap > 0.008:
+                yield from ex.move_by(side, (0.0, 0.0, -(gap - 0.002)), scale=0.4)
+            elif u[2] < np.cos(np.radians(2.0)):
+                yield from ex.move_by(side, (z - u) * lever * 1.5 * np.array([1.0, 1.0, 0.0]), duration=0.4)
+            else:
+                break
+            yield from ex.wait(0.15)
+        standing = ex.rot(bottle)[2, 2] > np.cos(np.radians(12.0))
+        # let go on the thumb's side while opening, then lift the hand clear
+        d = ex.geom_position(f"{side}_thumb_pad") - ex.pos(bottle)
+        d[2] = 0.0
+        away = ex.wrist[side].copy()
+        away[:3, 3] += 0.025 * d / max(float(np.linalg.norm(d)), 1e-9)
+        yield from ex.together(ex.hand_to(side, PREGRASP, 0.5), ex.move(side, away, duration=0.5))
+        yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
+        yield from ex.move_by(side, ex.wrist[side][:3, 0] * 0.05, scale=0.6)
+        if standing:
+            yield from hold(ex, 1.5)
+            return
 
 
 def side_grasp(ex: Expert, side: str, centre: np.ndarray, radius: float, *, fingers_first: bool = True) -> np.ndarray:
