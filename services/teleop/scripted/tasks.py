@@ -741,6 +741,9 @@ _UB_HEADING_SLACK = (0.0, 0.3, -0.3, 0.5, -0.5)
 #: close (the fingers turn the bottle by up to ~40 deg as they close)
 _UB_TURNS = np.radians([0.0, 45.0, -45.0, 70.0, -70.0, 95.0, -95.0, 120.0, -120.0])
 _UB_FIXES = (0.0, 0.35, -0.35, 0.7, -0.7)
+#: letting go: the hand opens slowly (s); opening in 0.5 s kicked a standing bottle over (50 seeds:
+#: 0.5 s 30, 1.2 s 32, 2.0 s 35, 2.5 s 34, 3.0 s 34)
+_UB_OPEN_TIME = 2.0
 
 
 def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -> tuple[np.ndarray, float, float]:
@@ -810,16 +813,17 @@ def upright_bottle(ex: Expert) -> Script:
     back at the robot would put the hand behind the standing bottle, so the bottle is first swung
     round on the table about its base end, in the same grip. It is never let go lying down: a
     lying cylinder rolls away at the slightest push (25 cm after one release, measured). Then the
-    hand, watching the bottle, sets it down and straightens it over its base, and lets go on the
-    thumb's side: the opposed thumb stays pressed on the bottle when the hand opens and, drawn
-    straight back, tipped it over."""
+    hand, watching the bottle, sets it down and straightens it over its base (pressing down a
+    little, so that the base pivots instead of sliding), and lets go slowly on the thumb's side:
+    the opposed thumb stays pressed on the bottle when the hand opens and, drawn straight back, or
+    opened fast, tipped it over."""
     bottle = ex.info["roles"]["target"]
     side = task_side(ex, bottle)
     yield from park(ex, other(side))
     radius, hh = (float(v) for v in ex.obj(bottle)["size"])
     z = np.array([0.0, 0.0, 1.0])
     for _ in range(3):
-        if ex.time_left() < 8.0:
+        if ex.time_left() < 8.0 or ex.pos(bottle)[2] < TABLE_Z - 0.05:  # out of time, or off the table
             return
         G, turn, along = _tip_up_plan(ex, side, bottle, radius, hh)
         pre = G.copy()
@@ -861,11 +865,13 @@ def upright_bottle(ex: Expert) -> Script:
         lever = (1.0 + along) * hh
         for _ in range(6):
             u = ex.rot(bottle)[:, 2]
-            gap = float(ex.pos(bottle)[2] - u[2] * hh - TABLE_Z)
+            # the base rim's lowest point over the table (a tilted bottle rests on its rim)
+            gap = float(ex.pos(bottle)[2] - u[2] * hh - radius * np.sqrt(max(0.0, 1.0 - u[2] ** 2)) - TABLE_Z)
             if gap > 0.008:
                 yield from ex.move_by(side, (0.0, 0.0, -(gap - 0.002)), scale=0.4)
             elif u[2] < np.cos(np.radians(2.0)):
-                yield from ex.move_by(side, (z - u) * lever * 1.5 * np.array([1.0, 1.0, 0.0]), duration=0.4)
+                # pressing down a little: the base must grip the table to pivot, not slide along
+                yield from ex.move_by(side, (z - u) * lever * 1.5 * np.array([1.0, 1.0, 0.0]) - 0.006 * z, duration=0.4)
             else:
                 break
             yield from ex.wait(0.15)
@@ -875,7 +881,7 @@ def upright_bottle(ex: Expert) -> Script:
         d[2] = 0.0
         away = ex.wrist[side].copy()
         away[:3, 3] += 0.025 * d / max(float(np.linalg.norm(d)), 1e-9)
-        yield from ex.together(ex.hand_to(side, PREGRASP, 0.5), ex.move(side, away, duration=0.5))
+        yield from ex.together(ex.hand_to(side, PREGRASP, _UB_OPEN_TIME), ex.move(side, away, duration=_UB_OPEN_TIME))
         yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
         yield from ex.move_by(side, ex.wrist[side][:3, 0] * 0.05, scale=0.6)
         if standing:
