@@ -744,6 +744,9 @@ _UB_FIXES = (0.0, 0.35, -0.35, 0.7, -0.7)
 #: letting go: the hand opens slowly (s); opening in 0.5 s kicked a standing bottle over (50 seeds:
 #: 0.5 s 30, 1.2 s 32, 2.0 s 35, 2.5 s 34, 3.0 s 34)
 _UB_OPEN_TIME = 2.0
+#: the bottle's turn in the closing hand beyond which it is grasped again (50 seeds: none 35,
+#: 12 deg 33, 20/25/30 deg 37)
+_UB_REGRASP_TURN = np.radians(25.0)
 
 
 def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -> tuple[np.ndarray, float, float]:
@@ -822,7 +825,8 @@ def upright_bottle(ex: Expert) -> Script:
     yield from park(ex, other(side))
     radius, hh = (float(v) for v in ex.obj(bottle)["size"])
     z = np.array([0.0, 0.0, 1.0])
-    for _ in range(3):
+    regrasped = False
+    for _ in range(4):
         if ex.time_left() < 8.0 or ex.pos(bottle)[2] < TABLE_Z - 0.05:  # out of time, or off the table
             return
         G, turn, along = _tip_up_plan(ex, side, bottle, radius, hh)
@@ -830,9 +834,17 @@ def upright_bottle(ex: Expert) -> Script:
         pre[2, 3] += ex.uniform(*ex.style.approach_height)
         yield from ex.move(side, pre, hand=PREGRASP)
         yield from ex.hesitate()
+        axis0 = ex.rot(bottle)[:, 2].copy()
         yield from ex.move(side, G, scale=0.5)
         yield from ex.hand_to(side, PINCH)
         yield from ex.wait(0.1)
+        if not regrasped and float(ex.rot(bottle)[:, 2] @ axis0) < np.cos(_UB_REGRASP_TURN):
+            # the closing fingers turned it far across the hand: a weak, skewed grip for the
+            # tip-up; let go and grasp it again, once
+            regrasped = True
+            yield from ex.hand_to(side, PREGRASP, 0.4)
+            yield from ex.move_by(side, (0.0, 0.0, 0.03), scale=0.5)
+            continue
         if turn != 0.0:
             # swing the cap end round, the base end sliding on the table as the pivot: the grip
             # only pushes (turned about the grip, the base's friction twisted the bottle out of it)
