@@ -716,15 +716,21 @@ def open_drawer(ex: Expert) -> Script:
 
 
 # ============================================================================ Reorient
+def turned_about(W: np.ndarray, point: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Pose ``W`` rotated by the world rotation ``R`` about ``point`` (what a held object's turn
+    does to the wrist holding it)."""
+    T = np.eye(4)
+    T[:3, :3] = R @ W[:3, :3]
+    T[:3, 3] = point + R @ (W[:3, 3] - point)
+    return T
+
+
 def rotate_about(ex: Expert, side: str, point: np.ndarray, axis: np.ndarray, angle: float, steps: int = 12,
                  step_time: float = 0.12) -> Script:
     """Turn the wrist about a world axis through ``point`` (a held object's centre), in steps."""
     W0 = ex.wrist[side].copy()
     for k in range(1, steps + 1):
-        Rk = axis_angle_to_matrix(axis, angle * k / steps)
-        W = np.eye(4)
-        W[:3, :3] = Rk @ W0[:3, :3]
-        W[:3, 3] = point + Rk @ (W0[:3, 3] - point)
+        W = turned_about(W0, point, axis_angle_to_matrix(axis, angle * k / steps))
         yield from ex.move(side, W, duration=step_time)
 
 
@@ -776,9 +782,7 @@ def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -
                 if e > best_cost:
                     continue
                 Rz = axis_angle_to_matrix(z, turn)
-                T = G.copy()
-                T[:3, :3] = Rz @ G[:3, :3]
-                T[:3, 3] = base + Rz @ (G[:3, 3] - base)
+                T = turned_about(G, base, Rz)
                 if turn != 0.0:
                     e += ex.reach_error(side, T)
                 if e > best_cost:
@@ -800,11 +804,7 @@ def _tip_motion(u: np.ndarray, p: np.ndarray, hh: float, radius: float,
     n = np.cross(u, z)
     n /= max(float(np.linalg.norm(n)), 1e-9)
     tip = float(np.arccos(np.clip(u[2], -1.0, 1.0)))
-    Rq = axis_angle_to_matrix(n, tip)
-    E = np.eye(4)
-    E[:3, :3] = Rq @ W[:3, :3]
-    E[:3, 3] = pivot + Rq @ (W[:3, 3] - pivot)
-    return pivot, n, tip, E
+    return pivot, n, tip, turned_about(W, pivot, axis_angle_to_matrix(n, tip))
 
 
 def upright_bottle(ex: Expert) -> Script:
@@ -859,9 +859,7 @@ def upright_bottle(ex: Expert) -> Script:
         fix, fix_cost = 0.0, np.inf
         for f in _UB_FIXES:
             Rz = axis_angle_to_matrix(z, f)
-            W = ex.wrist[side].copy()
-            W[:3, :3] = Rz @ W[:3, :3]
-            W[:3, 3] = b + Rz @ (W[:3, 3] - b)
+            W = turned_about(ex.wrist[side], b, Rz)
             e = ex.reach_error(side, _tip_motion(Rz @ u, b + Rz @ (p_b - b), hh, radius, W)[3]) + 0.01 * abs(f)
             if e < fix_cost:
                 fix, fix_cost = f, e
