@@ -743,6 +743,13 @@ _UB_GRASP_ALONG = (0.5, 0.0, -0.4)
 #: headings off square across the bottle (rad): a bottle pointing straight away from the shoulder
 #: has both square headings out of the wrist's range (5-14 cm reach error at the grasp, measured)
 _UB_HEADING_SLACK = (0.0, 0.3, -0.3, 0.5, -0.5)
+#: a heading off square puts the bottle across the hand at a slant. Slanted so that it runs nearer
+#: the wrist at the thumb's end, the thumb found no finger opposite (it pinched against the little
+#: finger alone) and the bottle turned or slid out: 10 of those 13 seeds failed, 3 of the 14
+#: slanted the other way (50 seeds). There the hand goes back along its fingers by this much (m)
+#: per unit of slant (tan of the bottle's angle to the knuckle line), so that the thumb's end lies
+#: where the index finger meets it: thumb and all four pads on the bottle (36 -> 40/50)
+_UB_SKEW_SHIFT = 0.03
 #: swings about the base end before the tip-up (rad): planned, and the small correction after the
 #: close (the fingers turn the bottle by up to ~40 deg as they close)
 _UB_TURNS = np.radians([0.0, 45.0, -45.0, 70.0, -70.0, 95.0, -95.0, 120.0, -120.0])
@@ -777,6 +784,16 @@ def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -
             G = ex.flange_to_wrist(make_transform(R, p))
             e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
                   + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
+            a = G[:3, :3].T @ axis  # the bottle's axis in the hand: y across the palm, z along the fingers
+            if a[2] * a[1] * rm.thumb_sign(side) < -1e-3:
+                # slanted nearer the wrist at the thumb's end: the hand goes back along its fingers
+                f = G[:3, 2].copy()
+                f[2] = 0.0
+                f /= max(float(np.linalg.norm(f)), 1e-9)
+                G = G.copy()
+                G[:3, 3] -= f * _UB_SKEW_SHIFT * abs(a[2] / max(abs(a[1]), 1e-3))
+                e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
+                      + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
             for turn in _UB_TURNS:
                 e = e0 + 0.02 * abs(turn)
                 if e > best_cost:
