@@ -17,7 +17,7 @@ mean chunk, and of a ridge regression from the normalised proprio history to the
 on the probe episodes and scored on the ``--shards`` samples.
 
     python benchmarks/policy_inputs.py --checkpoint DIR --shards 'runs/demos/demos-0001[7-8].tar' \
-        --probe-shards 'runs/demos/demos-000[0-9].tar' --probe-batches 40
+        --probe-shards 'runs/demos/demos-0000[0-9].tar' --probe-batches 40
 """
 
 from __future__ import annotations
