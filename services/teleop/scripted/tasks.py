@@ -782,8 +782,6 @@ def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -
         for heading in [psi + s * np.pi / 2 + d for s in (1.0, -1.0) for d in _UB_HEADING_SLACK]:
             p, R = top_grasp_flange_pose(c0 + a0 * along * hh, radius - _UB_PALM_DOWN, heading)
             G = ex.flange_to_wrist(make_transform(R, p))
-            e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
-                  + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
             a = G[:3, :3].T @ axis  # the bottle's axis in the hand: y across the palm, z along the fingers
             if a[2] * a[1] * rm.thumb_sign(side) < -1e-3:
                 # slanted nearer the wrist at the thumb's end: the hand goes back along its fingers
@@ -792,8 +790,8 @@ def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -
                 f /= max(float(np.linalg.norm(f)), 1e-9)
                 G = G.copy()
                 G[:3, 3] -= f * _UB_SKEW_SHIFT * abs(a[2] / max(abs(a[1]), 1e-3))
-                e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
-                      + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
+            e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
+                  + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
             for turn in _UB_TURNS:
                 e = e0 + 0.02 * abs(turn)
                 if e > best_cost:
