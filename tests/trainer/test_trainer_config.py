@@ -80,9 +80,14 @@ def test_missing_paths_are_refused_before_training(tmp_path, shard_sets):
 def test_shipped_recipes_parse():
     files = sorted(RECIPES.glob("*.yaml"))
     assert files, "no recipes shipped"
+    from services.trainer.loop import resolve_model_config
+
     for f in files:
         c = load_config(f)
         assert c.recipe in ("pretrain", "posttrain", "dagger")
+        if c.init.checkpoint is None:  # the model overrides of a from-scratch recipe give a valid model
+            m = resolve_model_config(c, None).validate()
+            assert m.inputs.action_dim == 48, f.name
 
 
 def test_pretrain_schedule_freeze_and_warmups():

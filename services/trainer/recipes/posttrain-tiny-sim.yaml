@@ -11,8 +11,8 @@
 #   (masked 75 %, the model did not use it: shuffling the states across a batch cost 1-3 mm);
 # - the backbone learns at the expert's rate (it is randomly initialised, not a pretrained VLM);
 # - world model off: offline its teacher is a random tiny DINOv3, whose features carry no information.
-# An experiment, not yet the stack's recipe (models/README.md): on 597 demonstrations of 6 tasks it was
-# stopped at step 4652 of 6000 (2026-12-16); its numbers are in benchmarks/README.md ("Session 6").
+# An experiment, not yet the stack's recipe (models/README.md): on 597 demonstrations of 6 tasks, run to
+# step 6000 in two sittings (2026-12-16), 1/9 in a closed-loop spot check; numbers in benchmarks/README.md ("Session 6").
 recipe: posttrain
 run_dir: runs/posttrain-tiny-sim
 seed: 0
