@@ -207,6 +207,29 @@ class Expert:
         dp, da = ik.errors(side, target)
         return dp + 0.1 * da
 
+    def path_reach_error(self, side: str, path: list[np.ndarray], iterations: int = 6, settle: int = 40) -> float:
+        """Like :meth:`reach_error`, but with the controller's table and arm keep-off, following the
+        wrist poses of ``path`` in turn (``settle`` IK steps at the first and the last, ``iterations``
+        between): where the robot's wrist would stay from the last pose (m, plus 0.1 m per rad).
+        Slower than :meth:`reach_error`; for checking a chosen motion, not for searching."""
+        from services.controller.ik import ArmIK, IKConfig
+        from shared import robot
+
+        ik = self.notes.get("ik_keepoff")
+        if ik is None:
+            ik = self.notes["ik_keepoff"] = ArmIK(IKConfig(collision_avoidance=True, max_velocity=(12.0,) * 7))
+        q = self.sim.joint_state().position
+        ik.sync(np.concatenate([q[robot.LEFT_ARM], q[robot.RIGHT_ARM]]))
+        ik.set_target(other(side), ik.flange_pose(other(side)))
+        target = np.eye(4)
+        for k, W in enumerate(path):
+            target = self.wrist_to_flange(W)
+            ik.set_target(side, target)
+            for _ in range(settle if k in (0, len(path) - 1) else iterations):
+                ik.step()
+        dp, da = ik.errors(side, target)
+        return dp + 0.1 * da
+
     def most_reachable(self, side: str, candidates: Iterable[np.ndarray]) -> np.ndarray:
         best, err = None, np.inf
         for W in candidates:

@@ -754,6 +754,18 @@ _UB_SKEW_SHIFT = 0.03
 #: close (the fingers turn the bottle by up to ~40 deg as they close)
 _UB_TURNS = np.radians([0.0, 45.0, -45.0, 70.0, -70.0, 95.0, -95.0, 120.0, -120.0])
 _UB_FIXES = (0.0, 0.35, -0.35, 0.7, -0.7)
+#: the tip-up, followed with the controller's table keep-off, ending this far (m) out of reach is
+#: done with the hand turning about the bottle's axis on the way (by one of ``_UB_TWISTS``, rad),
+#: where that is at least ``_UB_TWIST_GAIN`` nearer. A hand slanted 0.5 rad with its fingers toward
+#: the cap ends the tip-up with them 27 deg up and the forearm low: the reach sense without the
+#: keep-off called it reachable (0.1-0.3 cm), but the arm stopped on the keep-off with the wrist
+#: 7 cm above the wish and lifted the bottle off the table at a 22-26 deg tilt (seeds 9, 38, 42;
+#: 9-10 cm with the keep-off, 2-4 cm with a 30-60 deg twist)
+_UB_TABLE_SHORT = 0.03
+_UB_TWISTS = (-0.5, 0.5, -1.0, 1.0)
+_UB_TWIST_GAIN = 0.02
+#: a tip-up ending further than this from upright (rad) tips on from where the bottle is
+_UB_TIP_ON = np.radians(25.0)
 #: letting go: the hand opens slowly (s); opening in 0.5 s kicked a standing bottle over (50 seeds:
 #: 0.5 s 30, 1.2 s 32, 2.0 s 35, 2.5 s 34, 3.0 s 34)
 _UB_OPEN_TIME = 2.0
@@ -806,6 +818,23 @@ def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -
                 if e < best_cost:
                     best, best_cost = (G, float(turn), along), e
     return best
+
+
+def _tip_path(W: np.ndarray, u: np.ndarray, p: np.ndarray, hh: float, radius: float, twist: float = 0.0,
+              steps: int = 16) -> list[np.ndarray]:
+    """The wrist poses of the tip-up (:func:`_tip_motion`) in ``steps`` steps, the hand also turning
+    by ``twist`` (rad) about the bottle's own axis on the way: the bottle is round, so the twist
+    leaves where it goes unchanged but not where the forearm goes."""
+    pivot, n, tip, _ = _tip_motion(u, p, hh, radius, W)
+    b = p - u * hh
+    out = []
+    for k in range(1, steps + 1):
+        R = axis_angle_to_matrix(n, tip * k / steps)
+        Wk = turned_about(W, pivot, R)
+        if twist != 0.0:
+            Wk = turned_about(Wk, pivot + R @ (b - pivot), axis_angle_to_matrix(R @ u, twist * k / steps))
+        out.append(Wk)
+    return out
 
 
 def _tip_motion(u: np.ndarray, p: np.ndarray, hh: float, radius: float,
@@ -883,9 +912,34 @@ def upright_bottle(ex: Expert) -> Script:
         if fix != 0.0:
             yield from rotate_about(ex, side, b, z, fix, steps=8, step_time=0.12)
             u, p_b = ex.rot(bottle)[:, 2], ex.pos(bottle)
-        pivot, n, tip, _ = _tip_motion(u, p_b, hh, radius, ex.wrist[side])
-        yield from rotate_about(ex, side, pivot, n, tip, steps=16, step_time=0.2)
+        # the reach sense has no table keep-off: followed with it, a tip-up can end far short (the
+        # arm stops on the keep-off and the hand lifts the bottle off the table instead); then the
+        # hand also turns about the bottle's axis on the way, as far as brings the end in reach
+        W0 = ex.wrist[side].copy()
+        twist, twist_cost = 0.0, ex.path_reach_error(side, [W0] + _tip_path(W0, u, p_b, hh, radius))
+        if twist_cost > _UB_TABLE_SHORT:
+            for t in _UB_TWISTS:
+                e = ex.path_reach_error(side, [W0] + _tip_path(W0, u, p_b, hh, radius, t)) + 0.01 * abs(t)
+                if e < twist_cost - _UB_TWIST_GAIN:
+                    twist, twist_cost = t, e
+        for W in _tip_path(W0, u, p_b, hh, radius, twist):
+            yield from ex.move(side, W, duration=0.2)
         yield from ex.wait(0.2)
+        for _ in range(2):
+            # a bottle slanted across the hand squares up in the grip on the way up and ends the
+            # tip-up well short (28 deg, seeds 9 and 42 with the twist, the hand on its wish): tip
+            # on from where it is, if the arm can
+            u, p_b = ex.rot(bottle)[:, 2], ex.pos(bottle)
+            if u[2] > np.cos(_UB_TIP_ON):
+                break
+            W0 = ex.wrist[side].copy()
+            rest = _tip_path(W0, u, p_b, hh, radius, steps=6)
+            e = ex.path_reach_error(side, [W0] + rest)
+            if e > _UB_TABLE_SHORT:
+                break
+            for W in rest:
+                yield from ex.move(side, W, duration=0.2)
+            yield from ex.wait(0.2)
         # watch it: set it down (the grip may have lifted it) and move the hand over the base
         lever = (1.0 + along) * hh
         for _ in range(6):
