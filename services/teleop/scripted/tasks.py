@@ -754,6 +754,10 @@ _UB_SKEW_SHIFT = 0.03
 #: close (the fingers turn the bottle by up to ~40 deg as they close)
 _UB_TURNS = np.radians([0.0, 45.0, -45.0, 70.0, -70.0, 95.0, -95.0, 120.0, -120.0])
 _UB_FIXES = (0.0, 0.35, -0.35, 0.7, -0.7)
+#: the extra cost (m of reach error) of a swing over ``_UB_CAP_SWING_MAX`` (rad) with a slanted
+#: grasp that has the thumb at the cap end (see the plan)
+_UB_CAP_SWING_COST = 0.02
+_UB_CAP_SWING_MAX = np.radians(50.0)
 #: the tip-up, followed with the controller's table keep-off, ending this far (m) out of reach is
 #: done with the hand turning about the bottle's axis on the way (by one of ``_UB_TWISTS``, rad),
 #: where that is at least ``_UB_TWIST_GAIN`` nearer. A hand slanted 0.5 rad with its fingers toward
@@ -804,8 +808,16 @@ def _tip_up_plan(ex: Expert, side: str, bottle: str, radius: float, hh: float) -
                 G[:3, 3] -= f * _UB_SKEW_SHIFT * abs(a[2] / max(abs(a[1]), 1e-3))
             e0 = (ex.reach_error(side, G) + 0.01 * abs(along - _UB_GRASP_ALONG[0])
                   + 0.02 * abs((heading - psi) % np.pi - np.pi / 2))
+            # slanted with the thumb at the cap end, the thumb pad lies past the cap's end after the
+            # close (1.2-1.3 half heights from the centre at 0.3 rad off square, 1.9-2.1 at 0.5) and
+            # presses on its end face; in a long swing it stalls there (flex 0.07 of 1.3, 16 N) and
+            # the bottle pops out (seeds 1, 15, 27, 34): such swings cost a little extra, so that the
+            # other heading sign, thumb at the base end, is taken where it reaches nearly as well
+            thumb_cap = a[1] * rm.thumb_sign(side) > 0.0 and abs(a[2]) > 0.2 * abs(a[1])
             for turn in _UB_TURNS:
                 e = e0 + 0.02 * abs(turn)
+                if thumb_cap and abs(turn) > _UB_CAP_SWING_MAX:
+                    e += _UB_CAP_SWING_COST
                 if e > best_cost:
                     continue
                 Rz = axis_angle_to_matrix(z, turn)
