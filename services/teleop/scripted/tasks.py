@@ -773,6 +773,11 @@ _UB_TIP_ON = np.radians(25.0)
 #: letting go: the hand opens slowly (s); opening in 0.5 s kicked a standing bottle over (50 seeds:
 #: 0.5 s 30, 1.2 s 32, 2.0 s 35, 2.5 s 34, 3.0 s 34)
 _UB_OPEN_TIME = 2.0
+#: where the opened hand's thumb is still pressed on the standing bottle, the hand goes this much
+#: further (m) on the thumb's side before lifting
+_UB_AWAY_MORE = 0.025
+#: ... when the thumb's flex still stands this far (rad) from the open 0
+_UB_THUMB_STUCK = 0.5
 #: the bottle's turn in the closing hand beyond which it is grasped again (50 seeds: none 35,
 #: 12 deg 33, 20/25/30 deg 37)
 _UB_REGRASP_TURN = np.radians(25.0)
@@ -973,6 +978,11 @@ def upright_bottle(ex: Expert) -> Script:
         away = ex.wrist[side].copy()
         away[:3, 3] += 0.025 * d / max(float(np.linalg.norm(d)), 1e-9)
         yield from ex.together(ex.hand_to(side, PREGRASP, _UB_OPEN_TIME), ex.move(side, away, duration=_UB_OPEN_TIME))
+        if ex.hand_actual(side)[1] > _UB_THUMB_STUCK and ex.rot(bottle)[2, 2] > np.cos(np.radians(12.0)):
+            # the thumb stayed pressed on the standing bottle as the hand opened (7-9 N, its flex at
+            # 1.0 of the 0 asked; seed 27): lifting then dragged the bottle over, so the hand first
+            # goes further on the thumb's side
+            yield from ex.move_by(side, _UB_AWAY_MORE * d / max(float(np.linalg.norm(d)), 1e-9), duration=0.6)
         yield from ex.move_by(side, (0.0, 0.0, 0.1), scale=0.6)
         yield from ex.move_by(side, ex.wrist[side][:3, 0] * 0.05, scale=0.6)
         if standing:
