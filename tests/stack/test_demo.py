@@ -17,7 +17,7 @@ def test_demo_runs_an_instructed_episode_to_its_outcome(repo_root, tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     rrd = tmp_path / "demo.rrd"
     p = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--episodes", "press_button:10000",
-                        "--max-episode-s", "4", "--duration", "1", "--rerun", str(rrd)],
+                        "--max-episode-s", "6", "--duration", "1", "--rerun", str(rrd)],
                        cwd=repo_root, env=env, capture_output=True, text=True, timeout=400)
     out = p.stdout + p.stderr
     assert p.returncode == 0, out[-4000:]
@@ -25,7 +25,9 @@ def test_demo_runs_an_instructed_episode_to_its_outcome(repo_root, tmp_path):
     assert line is not None, out[-4000:]
     assert re.search(r"-> (success in [0-9.]+s|timeout|failure)", line), line
     chunks = int(re.search(r"(\d+) chunks", line).group(1))
-    assert chunks >= 5, line  # the policy server answered the arbiter's requests all episode long
+    # The policy server kept answering the arbiter all episode long. The count depends on the machine's
+    # load (2 chunks in 4 s were seen beside a training run), so the bound is low and the episode longer.
+    assert chunks >= 3, line
     assert "Instructed episodes" in out and "| `press_button` |" in out
     assert re.search(r"policy/chunk\s", out), "the monitor saw the chunks"
     assert "[demo] OK" in out
