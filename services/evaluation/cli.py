@@ -14,8 +14,10 @@ def eval_command(
     trials: Annotated[int, typer.Option(help="trials per task")] = 20,
     seed0: Annotated[int, typer.Option(help="first seed; trial i uses seed0 + i")] = 10_000,
     latency_steps: Annotated[int, typer.Option(help="simulated inference latency in action steps (= RTC delay)")] = 4,
-    out: Annotated[Path, typer.Option(help="results directory (results.md, results.json)")] = Path("runs/eval"),
+    out: Annotated[Path, typer.Option(help="results directory (results.md, results.json, trials.jsonl as they finish)")] = Path("runs/eval"),
     videos: Annotated[bool, typer.Option(help="write a head-camera video per trial")] = False,
+    max_time_s: Annotated[Optional[float], typer.Option(help="cut every trial at this many simulated seconds "
+                                                             "(a quick smoke run; default: each task's own limit)")] = None,
     width: Annotated[int, typer.Option(help="render width")] = 160,
     height: Annotated[int, typer.Option(help="render height")] = 120,
     prefix_mode: Annotated[str, typer.Option(help="rtc: chunks conditioned on the committed prefix (training-time RTC); "
@@ -23,7 +25,14 @@ def eval_command(
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (0: deterministic chunks; "
                                                               "default: the checkpoint's)")] = None,
 ) -> None:
-    """Evaluate a checkpoint in simulation (in one process, faster than real time)."""
+    """Evaluate a checkpoint in simulation (in one process, faster than real time).
+
+    Each finished trial is appended to ``OUT/trials.jsonl`` at once (a long evaluation that dies keeps
+    what it measured) and, when the output is not a terminal (a log file, a cluster job), printed as
+    one line, where an interactive run shows a progress bar."""
+    import json
+    from dataclasses import asdict
+
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -36,21 +45,31 @@ def eval_command(
         raise typer.Exit(2)
     cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                      video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
-                     noise_scale=noise_scale)
+                     noise_scale=noise_scale, max_time_s=max_time_s)
     console = Console()
     try:
         ev = Evaluator(checkpoint, cfg)
     except EvalError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "trials.jsonl"
+    log.write_text("")
+    total = len(names) * trials
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=console) as bar:
-        job = bar.add_task("trials", total=len(names) * trials)
-        ok = {"n": 0}
+                  console=console, disable=not console.is_terminal) as bar:
+        job = bar.add_task("trials", total=total)
+        done = {"n": 0, "ok": 0}
 
         def tick(tr) -> None:
-            ok["n"] += tr.success
-            bar.update(job, advance=1, description=f"{tr.task} seed {tr.seed}: {tr.reason} ({ok['n']} ok)")
+            done["n"] += 1
+            done["ok"] += tr.success
+            with log.open("a") as f:
+                f.write(json.dumps(asdict(tr), default=str) + "\n")
+            line = f"{tr.task} seed {tr.seed}: {tr.reason} ({done['ok']} ok)"
+            bar.update(job, advance=1, description=line)
+            if not console.is_terminal:
+                console.print(f"[{done['n']}/{total}] {line} in {tr.wall_s:.1f} s wall", highlight=False)
 
         results, summary = ev.run(progress=tick)
     js, md = write(out, results, summary, title=f"Evaluation of {checkpoint}")

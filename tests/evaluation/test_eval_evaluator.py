@@ -82,3 +82,22 @@ def test_right_object_scoring():
     assert right_object(p0, moved_wrong) == (False, ["blue_cube"])
     s = summarize([])
     assert "tasks" in s and markdown(s)
+
+
+def test_eval_command_logs_each_trial_as_it_finishes(fixed_checkpoint, tmp_path):
+    """`egosteer eval` in a log file: one line per trial and trials.jsonl written as they finish."""
+    from typer.testing import CliRunner
+
+    from services.cli import _mount_subapps, app
+
+    _mount_subapps()
+    out = tmp_path / "ev"
+    r = CliRunner().invoke(app, ["eval", "--checkpoint", str(fixed_checkpoint), "--tasks", "press_button",
+                                 "--trials", "2", "--max-time-s", "1", "--width", "64", "--height", "64",
+                                 "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "[1/2] press_button seed 10000:" in r.output and "[2/2] press_button seed 10001:" in r.output
+    lines = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
+    assert [(x["task"], x["seed"]) for x in lines] == [("press_button", 10000), ("press_button", 10001)]
+    final = json.loads((out / "results.json").read_text())
+    assert [t["reason"] for t in final["trials"]] == [x["reason"] for x in lines]
