@@ -12,7 +12,8 @@
 # - the backbone learns at the expert's rate (it is randomly initialised, not a pretrained VLM);
 # - world model off: offline its teacher is a random tiny DINOv3, whose features carry no information.
 # An experiment, not yet the stack's recipe (models/README.md): on 597 demonstrations of 6 tasks, run to
-# step 6000 in two sittings (2026-12-16), 1/9 in a closed-loop spot check; numbers in benchmarks/README.md ("Session 6").
+# step 6000 in two sittings (2026-12-16), 1/9 in a closed-loop spot check; continued 7000 steps from there
+# (2026-12-17, fresh cosine from 2e-4): 22/120 on the 6 tasks x 20 trials; benchmarks/README.md ("Session 6", "Session 7").
 recipe: posttrain
 run_dir: runs/posttrain-tiny-sim
 seed: 0
