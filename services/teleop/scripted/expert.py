@@ -187,21 +187,29 @@ class Expert:
         return e
 
     # ------------------------------------------------------------------ body sense
+    def _scratch_ik(self, side: str, keep_off: bool):
+        """A scratch IK (one per kind, kept in ``notes``) synced to the robot's current arm joints,
+        the other arm held where it is: the operator's body sense, with or without the controller's
+        table and arm keep-off."""
+        from services.controller.ik import ArmIK, IKConfig
+        from shared import robot
+
+        key = "ik_keepoff" if keep_off else "ik"
+        ik = self.notes.get(key)
+        if ik is None:
+            ik = self.notes[key] = ArmIK(IKConfig(collision_avoidance=keep_off, max_velocity=(12.0,) * 7))
+        q = self.sim.joint_state().position
+        ik.sync(np.concatenate([q[robot.LEFT_ARM], q[robot.RIGHT_ARM]]))
+        ik.set_target(other(side), ik.flange_pose(other(side)))
+        return ik
+
     def reach_error(self, side: str, W: np.ndarray, iterations: int = 60) -> float:
         """How far (m, plus 0.1 m per rad) the robot's wrist would stay from ``W``: the operator's
         sense of what the robot can do, from a scratch IK (no collision limits) started at the
         robot's current arm joints. Used to pick a comfortable hand orientation."""
-        from services.controller.ik import ArmIK, IKConfig
-        from shared import robot
-
-        ik = self.notes.get("ik")
-        if ik is None:
-            ik = self.notes["ik"] = ArmIK(IKConfig(collision_avoidance=False, max_velocity=(12.0,) * 7))
-        q = self.sim.joint_state().position
-        ik.sync(np.concatenate([q[robot.LEFT_ARM], q[robot.RIGHT_ARM]]))
+        ik = self._scratch_ik(side, keep_off=False)
         target = self.wrist_to_flange(W)
         ik.set_target(side, target)
-        ik.set_target(other(side), ik.flange_pose(other(side)))
         for _ in range(iterations):
             ik.step()
         dp, da = ik.errors(side, target)
@@ -212,15 +220,7 @@ class Expert:
         wrist poses of ``path`` in turn (``settle`` IK steps at the first and the last, ``iterations``
         between): where the robot's wrist would stay from the last pose (m, plus 0.1 m per rad).
         Slower than :meth:`reach_error`; for checking a chosen motion, not for searching."""
-        from services.controller.ik import ArmIK, IKConfig
-        from shared import robot
-
-        ik = self.notes.get("ik_keepoff")
-        if ik is None:
-            ik = self.notes["ik_keepoff"] = ArmIK(IKConfig(collision_avoidance=True, max_velocity=(12.0,) * 7))
-        q = self.sim.joint_state().position
-        ik.sync(np.concatenate([q[robot.LEFT_ARM], q[robot.RIGHT_ARM]]))
-        ik.set_target(other(side), ik.flange_pose(other(side)))
+        ik = self._scratch_ik(side, keep_off=True)
         target = np.eye(4)
         for k, W in enumerate(path):
             target = self.wrist_to_flange(W)
