@@ -24,6 +24,10 @@ def eval_command(
                                                   "naive: unconditioned chunks with the prefix pasted (the no-RTC baseline)")] = "rtc",
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (0: deterministic chunks; "
                                                               "default: the checkpoint's)")] = None,
+    blend_steps: Annotated[int, typer.Option(help="cross-fade the first N new steps of each chunk from the previous plan "
+                                                  "(0: switch at the seam; see services/teleop/rtc.py)")] = 0,
+    unseen_paraphrases: Annotated[bool, typer.Option(help="instruct every trial with a rewrite of its instruction that no "
+                                                          "training template uses (services/evaluation/paraphrase.py)")] = False,
 ) -> None:
     """Evaluate a checkpoint in simulation (in one process, faster than real time).
 
@@ -37,6 +41,7 @@ def eval_command(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator
+    from services.evaluation.paraphrase import unseen_paraphrase
     from services.evaluation.report import markdown, write
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
@@ -45,7 +50,8 @@ def eval_command(
         raise typer.Exit(2)
     cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                      video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
-                     noise_scale=noise_scale, max_time_s=max_time_s)
+                     noise_scale=noise_scale, max_time_s=max_time_s, blend_steps=blend_steps,
+                     paraphrase=unseen_paraphrase if unseen_paraphrases else None)
     console = Console()
     try:
         ev = Evaluator(checkpoint, cfg)
@@ -128,3 +134,56 @@ def ablate_rtc_command(
         raise typer.Exit(2)
     console.print(markdown(res))
     console.print(f"wrote {out / 'ablation.md'} and {out / 'ablation.json'}")
+
+
+def dagger_round_command(
+    checkpoint: Annotated[Path, typer.Option(help="the policy to deploy (a post-trained checkpoint directory)")],
+    tasks: Annotated[str, typer.Option(help="comma-separated task names")],
+    attempts: Annotated[int, typer.Option(help="policy attempts per task")] = 10,
+    seed0: Annotated[int, typer.Option(help="first seed (DAgger seeds stay clear of evaluation seeds 10000..)")] = 20_000,
+    out: Annotated[Path, typer.Option(help="where the intervention shards and summary.json go")] = Path("runs/dagger"),
+    stall_s: Annotated[float, typer.Option(help="the operator takes over after this long without task progress")] = 3.0,
+    handback_after: Annotated[Optional[float], typer.Option(help="seconds of correction before handing back "
+                                                                "(default: correct until the task is done)")] = None,
+    max_interventions: Annotated[int, typer.Option(help="interventions per attempt at most")] = 1,
+    latency_steps: Annotated[int, typer.Option(help="simulated inference latency in action steps (= RTC delay)")] = 4,
+    width: Annotated[int, typer.Option(help="render width (the checkpoint's training resolution)")] = 160,
+    height: Annotated[int, typer.Option(help="render height")] = 120,
+    noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (default: the checkpoint's)")] = None,
+) -> None:
+    """One DAgger collection round: the policy drives, the scripted operator watches and takes over when
+    the attempt stalls, corrects, and hands back; only the intervention segments are written.
+
+    Refine on them with ``egosteer train dagger --shards robot=DEMOS --shards dagger=OUT/*.tar
+    --weight dagger=5 --segments dagger=intervention``."""
+    import json
+    import time
+    from dataclasses import asdict
+
+    from services.evaluation.dagger import dagger_round
+    from services.evaluation.evaluate import EvalError
+    from services.teleop.scripted.operator import InterventionPlan
+
+    names = [t.strip() for t in tasks.split(",") if t.strip()]
+    plan = InterventionPlan(on_stall=True, stall_s=stall_s, handback_after=handback_after, max_interventions=max_interventions)
+    total = len(names) * attempts
+    state = {"n": 0, "t0": time.perf_counter()}
+
+    def said(res) -> None:
+        state["n"] += 1
+        el = time.perf_counter() - state["t0"]
+        typer.echo(f"[{state['n']}/{total}] {res.task} seed {res.seed}: {res.reason}, {len(res.interventions)} intervention(s) "
+                   f"({el / 60:.1f} min, ~{el / state['n'] * (total - state['n']) / 60:.0f} min left)")
+
+    try:
+        s = dagger_round(checkpoint, names, attempts, out, seed0=seed0, plan=plan, latency_steps=latency_steps,
+                         image_size=(width, height), noise_scale=noise_scale, on_attempt=said)
+    except EvalError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
+    summary = {**asdict(s), "handover_success_rate": s.handover_success_rate, "plan": asdict(plan),
+               "checkpoint": str(checkpoint), "wall_s": time.perf_counter() - state["t0"]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    typer.echo(f"{s.attempts} attempts, {s.successes} successes, {s.interventions} interventions -> {s.segments} segments "
+               f"({s.segment_frames} frames; {s.policy_frames} policy-driven frames not written); handover success "
+               f"{s.handover_success_rate:.0%}; wrote {', '.join(s.shards) or 'no shards'} and {out / 'summary.json'}")

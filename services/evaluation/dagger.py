@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.episode import Episode, ShardWriter, make_key
+from shared.episode import Episode, make_key
 
 
 def segments(flags: np.ndarray, min_len: int = 8) -> list[tuple[int, int]]:
@@ -45,6 +45,23 @@ def crop(ep: Episode, start: int, end: int, suffix: str) -> Episode:
     )
 
 
+def crop_robot(rep: Any, start: int, end: int, suffix: str) -> Any:
+    """Frames [start, end) of a recorded robot attempt with every robot-only array (the chest camera
+    above all: a policy that sees both cameras must be refined on segments that have both)."""
+    sl = slice(start, end)
+
+    def cut(a: Any) -> Any:
+        return None if a is None else np.asarray(a)[sl]
+
+    chest_T = rep.chest_T_c_w if rep.chest_T_c_w is None or np.ndim(rep.chest_T_c_w) == 2 else cut(rep.chest_T_c_w)
+    return dataclasses.replace(
+        rep, episode=crop(rep.episode, start, end, suffix), chest_rgb=cut(rep.chest_rgb), chest_depth=cut(rep.chest_depth),
+        chest_T_c_w=chest_T, joint_position=cut(rep.joint_position), joint_velocity=cut(rep.joint_velocity),
+        joint_target=cut(rep.joint_target), command=cut(rep.command), intervention=cut(rep.intervention), mode=cut(rep.mode),
+        robot={**rep.robot, "dagger_segment": [int(start), int(end)]},
+    )
+
+
 @dataclass
 class DaggerSummary:
     attempts: int = 0
@@ -64,14 +81,15 @@ class DaggerSummary:
 
 def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_dir: Path | str, *, seed0: int = 20_000,
                  plan: Any | None = None, latency_steps: int = 4, image_size: tuple[int, int] = (160, 120),
-                 min_segment: int = 8, on_attempt: Any | None = None) -> DaggerSummary:
+                 min_segment: int = 8, on_attempt: Any | None = None,
+                 noise_scale: float | None = None, cameras: tuple[str, ...] | None = None) -> DaggerSummary:
     """Run ``episodes`` policy attempts per task with a watching operator; write intervention segments."""
     import torch
 
     from services.evaluation.evaluate import check_checkpoint, check_tasks
     from services.policy.runtime import PolicyRuntime
     from services.teleop.policy_drivers import RuntimePolicy
-    from services.teleop.recorder import EpisodeRecorder
+    from services.teleop.recorder import EpisodeRecorder, RobotShardWriter
     from services.teleop.scripted.operator import InterventionPlan
     from services.teleop.stack import RobotStack
 
@@ -79,17 +97,20 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     check_checkpoint(checkpoint, latency_steps)
     torch.set_num_threads(1)
     plan = plan or InterventionPlan(on_stall=True, stall_s=2.0, handback_after=None, max_interventions=1)
-    driver = RuntimePolicy(PolicyRuntime(checkpoint, device="cpu", max_frame_age_s=1.0), latency_steps=latency_steps)
+    runtime = PolicyRuntime(checkpoint, device="cpu", max_frame_age_s=1.0, noise_scale=noise_scale)
+    cameras = tuple(cameras or runtime.cameras)  # record what the policy sees
+    driver = RuntimePolicy(runtime, latency_steps=latency_steps)
     stack = RobotStack(image_size=image_size, policy=driver)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = DaggerSummary()
-    shard = out / "dagger-000000.tar"
-    with ShardWriter(str(shard)) as writer:
+    writer = RobotShardWriter(out, prefix="dagger", episodes_per_shard=64)
+    try:
         for task in tasks:
             pt = summary.per_task.setdefault(task, {"attempts": 0, "successes": 0, "interventions": 0, "segments": 0})
             for seed in range(seed0, seed0 + episodes):
-                rec = EpisodeRecorder(cameras=("head",), depth=False, keep_failures=True)
+                rec = EpisodeRecorder(cameras=cameras, depth=False, keep_failures=True)
+                driver.reset()
                 res = stack.run_episode(task, seed, driver="policy", plan=plan, recorder=rec)
                 summary.attempts += 1
                 pt["attempts"] += 1
@@ -106,15 +127,16 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
                 flags = np.asarray(rep.intervention, bool)
                 summary.policy_frames += int((~flags).sum())
                 for k, (a, b) in enumerate(segments(flags, min_segment)):
-                    seg = crop(rep.episode, a, b, f"i{k}")
-                    writer.write(seg)
+                    writer.write(crop_robot(rep, a, b, f"i{k}"))
                     summary.segments += 1
                     pt["segments"] += 1
                     summary.segment_frames += b - a
                 res.episode = None
                 if on_attempt is not None:
                     on_attempt(res)
-    summary.shards = [str(shard)] if summary.segments else []
-    if not summary.segments:
-        shard.unlink(missing_ok=True)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.close()
+    summary.shards = list(writer.shards)
     return summary

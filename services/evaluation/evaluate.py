@@ -37,12 +37,14 @@ class EvalConfig:
     latency_steps: int = DEPLOY_DELAY
     image_size: tuple[int, int] = (160, 120)
     instruction_level: int | None = None
-    paraphrase: Callable[[str, str, int], str] | None = None  # (task, instruction, seed) -> unseen paraphrase
+    #: (instruction, seed, the task's template instructions) -> a paraphrase never seen in training
+    paraphrase: Callable[[str, int, Sequence[str]], str] | None = None
     video_dir: Path | None = None
     num_steps: int | None = None
     max_time_s: float | None = None  # cut trials short (tests); default: each task's time limit
     prefix_mode: str = "rtc"  # "naive": the no-RTC baseline (unconditioned chunks, prefix pasted)
     noise_scale: float | None = None  # initial-noise scale at inference (default: the checkpoint's)
+    blend_steps: int = 0  # executor seam blending (services.teleop.rtc): new steps cross-faded from the old plan
 
 
 def check_tasks(tasks: Sequence[str]) -> list[str]:
@@ -173,7 +175,9 @@ class Evaluator:
     def __init__(self, checkpoint: Path | str, config: EvalConfig, runtime: Any | None = None):
         check_tasks(config.tasks)
         check_checkpoint(checkpoint, config.latency_steps, config.prefix_mode)
+        from services.teleop.arbiter import ArbiterConfig
         from services.teleop.policy_drivers import RuntimePolicy
+        from services.teleop.rtc import RtcSchedule
         from services.teleop.stack import RobotStack
 
         if runtime is None:
@@ -188,7 +192,8 @@ class Evaluator:
         self.checkpoint = Path(checkpoint)
         self._instruction = ""
         self.driver = RuntimePolicy(runtime, latency_steps=config.latency_steps)
-        self.stack = RobotStack(image_size=config.image_size, policy=self.driver)
+        schedule = RtcSchedule(blend=config.blend_steps)  # delay 4: the deployment schedule whatever the latency
+        self.stack = RobotStack(image_size=config.image_size, policy=self.driver, arbiter=ArbiterConfig(schedule=schedule))
 
     def trial(self, task: str, seed: int) -> Trial:
         from services.simulator.tasks import TASKS
@@ -212,7 +217,10 @@ class Evaluator:
             self.stack.sim.reset(task, seed, instruction_level=cfg.instruction_level)
             instr = self.stack.sim.instruction
             if cfg.paraphrase is not None:
-                instr, kind = cfg.paraphrase(task, instr, seed), "unseen_paraphrase"
+                seen = self.stack.sim.task.instructions().all()
+                instr, kind = cfg.paraphrase(instr, seed, seen), "unseen_paraphrase"
+                if instr in seen:
+                    raise EvalError(f"paraphrase {instr!r} is one of the task's training instructions")
             self._instruction = instr
             # None: the stack hands the policy the task's own instruction at reset; else an override
             self.driver.instruction = instr if kind != "template" else None

@@ -78,7 +78,10 @@ def execution(trials: list[Trial]) -> dict[str, Any] | None:
     ji = tot["inside_sum"] / tot["inside_n"] if tot["inside_n"] else float("nan")
     return {"policy_steps": tot["steps"], "pauses": tot["pauses"],
             "pause_rate": tot["pauses"] / tot["steps"] if tot["steps"] else float("nan"),
-            "jerk_boundary": jb, "jerk_inside": ji, "jerk_ratio": jb / ji if ji and not math.isnan(ji) else float("nan")}
+            "jerk_boundary": jb, "jerk_inside": ji, "jerk_ratio": jb / ji if ji and not math.isnan(ji) else float("nan"),
+            # every window pooled: blending moves jerk from the seam into the chunk, this says whether it also removes it
+            "jerk_all": ((tot["boundary_sum"] + tot["inside_sum"]) / (tot["boundary_n"] + tot["inside_n"])
+                         if tot["boundary_n"] + tot["inside_n"] else float("nan"))}
 
 
 def _pct(x: float | None) -> str:
@@ -105,7 +108,7 @@ def markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
     if ex:
         lines.append(f"Execution: {ex['pauses']} pauses in {ex['policy_steps']} policy steps; wrist jerk at chunk seams "
                      f"{_num(ex['jerk_boundary'])} vs inside chunks {_num(ex['jerk_inside'])} m/s^3 "
-                     f"(ratio {_num(ex['jerk_ratio'], '{:.2f}')}).")
+                     f"(ratio {_num(ex['jerk_ratio'], '{:.2f}')}; all windows {_num(ex.get('jerk_all', float('nan')))}).")
     if summary.get("unseen_paraphrases"):
         u = summary["unseen_paraphrases"]
         lines.append(f"Unseen paraphrases: {_pct(u['success_rate'])} ({u['successes']}/{u['trials']}).")

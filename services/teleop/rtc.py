@@ -7,6 +7,14 @@ steps. A request is issued at step s carrying the planned actions for s..s+d-1; 
 arrive within d steps. The rest of each chunk (steps keep..h-1) is kept as a fallback, so a late
 chunk costs accuracy, not a pause.
 
+Seam blending (``blend`` > 0, off by default): a learned model's first new step is never exactly
+where the previous chunk was heading, and a step of a few millimetres every ``keep - delay`` steps
+is a jerk spike at every seam. With blending, the first ``blend`` new steps of a chunk cross-fade
+from the previous chunk's plan (which continues its own prefix smoothly) to the new chunk on a
+raised-cosine ramp, so the switch is spread over ``blend`` steps instead of one. The committed
+prefix of the next request is read from the blended plan: the model is conditioned on what will
+really execute.
+
 This module is pure (no bus, no clock): the arbiter calls :meth:`ChunkExecutor.tick` once per
 action step (30 Hz) and :meth:`ChunkExecutor.on_chunk` when a chunk arrives.
 """
@@ -25,10 +33,19 @@ class RtcSchedule:
     horizon: int = CHUNK_HORIZON
     keep: int = 12
     delay: int = 4
+    blend: int = 0  # new steps cross-faded from the previous chunk's plan (0: switch at once)
 
     def __post_init__(self) -> None:
         if not 0 <= self.delay < self.keep <= self.horizon:
             raise ValueError(f"need 0 <= delay < keep <= horizon, got {self}")
+        if not 0 <= self.blend <= self.horizon - self.delay:
+            raise ValueError(f"need 0 <= blend <= horizon - delay, got {self}")
+
+    def blend_weight(self, k: int) -> float:
+        """Weight of the new chunk at its ``k``-th new step (raised cosine, 1 from ``blend`` on)."""
+        if k >= self.blend:
+            return 1.0
+        return float(0.5 - 0.5 * np.cos(np.pi * (k + 1) / (self.blend + 1)))
 
     @property
     def execute(self) -> int:
@@ -55,6 +72,7 @@ class ExecutorStats:
     stale_chunks: int = 0  # answered no outstanding request (or an old one): dropped
     bad_chunks: int = 0  # wrong shape or prefix not honoured: dropped
     fallback_steps: int = 0  # steps executed from an older chunk's tail
+    blended_steps: int = 0  # planned steps cross-faded from the previous plan (schedule.blend)
     startup_ticks: int = 0
 
 
@@ -176,7 +194,13 @@ class ChunkExecutor:
             t = start_step + i
             if t <= self._step:
                 continue  # already executed from the fallback: never repeat a step
-            self._plan[t] = _Planned(a[i], self._chunk_seq, fallback=i >= sch.keep)
+            action = a[i]
+            old = self._plan.get(t)
+            w = sch.blend_weight(i - req.delay)
+            if w < 1.0 and old is not None:
+                action = old.action + w * (a[i] - old.action)
+                self.stats.blended_steps += 1
+            self._plan[t] = _Planned(action, self._chunk_seq, fallback=i >= sch.keep)
         return True
 
     @property

@@ -41,3 +41,9 @@ def test_round_writes_only_intervention_frames(tmp_path):
     assert s.policy_frames > 0, "the policy-driven frames exist but were not written"
     start, end = eps[0].source["dagger_segment"]
     assert end - start == len(eps[0])
+    from services.teleop.recorder import read_robot_shard
+
+    robot = read_robot_shard(s.shards[0], decode_rgb=True)
+    assert robot[0].intervention.all(), "only operator-driven frames"
+    assert robot[0].chest_rgb is not None and len(robot[0].chest_rgb) == len(eps[0]), \
+        "the policy sees the chest camera, so its refinement data must carry it"

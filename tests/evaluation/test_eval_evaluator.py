@@ -101,3 +101,26 @@ def test_eval_command_logs_each_trial_as_it_finishes(fixed_checkpoint, tmp_path)
     assert [(x["task"], x["seed"]) for x in lines] == [("press_button", 10000), ("press_button", 10001)]
     final = json.loads((out / "results.json").read_text())
     assert [t["reason"] for t in final["trials"]] == [x["reason"] for x in lines]
+
+
+def test_unseen_paraphrase_trials_are_scored_apart(fixed_checkpoint):
+    from services.evaluation.paraphrase import unseen_paraphrase
+
+    ev = Evaluator(fixed_checkpoint, EvalConfig(tasks=["press_button"], trials=1, max_time_s=1.0, paraphrase=unseen_paraphrase))
+    told = []
+    real = ev.driver.runtime.infer
+
+    def spy(req):
+        chunk = real(req)
+        told.append(chunk.instruction)
+        return chunk
+
+    ev.driver.runtime.infer = spy
+    trials, summary = ev.run()
+    t = trials[0]
+    assert t.reason != "error", t.error
+    assert t.instruction_kind == "unseen_paraphrase"
+    assert t.instruction not in ev.stack.sim.task.instructions().all()
+    assert told and set(told) == {t.instruction}, "every chunk was conditioned on the paraphrase, not the template"
+    assert summary["unseen_paraphrases"]["trials"] == 1
+    assert "Unseen paraphrases" in markdown(summary)

@@ -99,3 +99,55 @@ def test_jerk_summary_separates_boundaries():
         j.add(x, is_first_of_chunk=t % 8 == 0)
     s = j.summary()
     assert s["boundary"] > 10 * max(s["inside"], 1e-9)
+
+
+def _seam_run(blend: int, jump: float, n_steps: int = 120) -> tuple[ChunkExecutor, np.ndarray, list[bool]]:
+    """A smooth ramp where every chunk's new steps sit ``jump`` off where the last chunk was heading."""
+    ex = ChunkExecutor(RtcSchedule(blend=blend))
+    in_flight = [(ex.start(0, step_action(0)), 4)]
+    xs, seams, last_id = [], [], None
+    for t in range(n_steps):
+        for r in [r for r, a in in_flight if a <= t]:
+            k = ex.stats.chunks + 1
+            c = np.stack([step_action(r.step + i) + k * jump for i in range(32)])
+            c[: len(r.prefix)] = r.prefix
+            assert ex.on_chunk(r.step, c)
+        in_flight = [(r, a) for r, a in in_flight if a > t]
+        action, req = ex.tick(t)
+        if ex.last_fresh:
+            xs.append(action[0])
+            seams.append(last_id is not None and ex.last_chunk_id != last_id)
+            last_id = ex.last_chunk_id
+        if req is not None:
+            in_flight.append((req, t + 4))
+    return ex, np.array(xs), seams
+
+
+def test_seam_blending_spreads_a_chunk_jump_over_the_blend_steps():
+    ex0, x0, _ = _seam_run(blend=0, jump=5.0)
+    ex8, x8, _ = _seam_run(blend=8, jump=5.0)
+    assert ex0.stats.blended_steps == 0 and ex8.stats.blended_steps > 0
+    assert ex8.stats.idle_ticks == 0 and ex8.stats.chunks == ex0.stats.chunks
+    # without blending each seam is one 6-unit step (1 of motion + the 5 jump); with it no step exceeds ~2
+    assert np.max(np.diff(x0)) == pytest.approx(6.0)
+    assert np.max(np.diff(x8)) < 2.0
+    # and it still ends up where the chunks go: the same position once a chunk is fully faded in
+    j0 = ChunkBoundaryJerk()
+    j8 = ChunkBoundaryJerk()
+    _, _, s0 = _seam_run(0, 5.0)
+    _, _, s8 = _seam_run(8, 5.0)
+    for x, s in zip(x0, s0):
+        j0.add(np.array([x]), s)
+    for x, s in zip(x8, s8):
+        j8.add(np.array([x]), s)
+    assert j0.summary()["ratio"] > 10 * j8.summary()["ratio"]
+    assert j8.summary()["boundary"] < 0.1 * j0.summary()["boundary"]
+
+
+def test_seam_blending_keeps_a_consistent_chunk_exact():
+    """A policy whose chunks agree with each other is executed exactly, blended or not."""
+    _, x0, _ = _seam_run(blend=0, jump=0.0)
+    _, x8, _ = _seam_run(blend=8, jump=0.0)
+    assert np.allclose(x0, x8)
+    with pytest.raises(ValueError):
+        RtcSchedule(blend=29)
