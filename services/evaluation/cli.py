@@ -116,6 +116,9 @@ def ablate_rtc_command(
     out: Annotated[Path, typer.Option(help="results directory")] = Path("runs/ablate-rtc"),
     width: Annotated[int, typer.Option()] = 96,
     height: Annotated[int, typer.Option()] = 72,
+    blend_steps: Annotated[list[int], typer.Option(help="executor seam cross-fade; repeat (--blend-steps 0 --blend-steps 8) "
+                                                        "to run every arm at each")] = [0],  # noqa: B006 - typer needs a literal
+    noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (default: the checkpoint's)")] = None,
 ) -> None:
     """RTC on vs off at the deployment delay: success, execution pauses, chunk-seam vs inside-chunk jerk."""
     from rich.console import Console
@@ -125,10 +128,12 @@ def ablate_rtc_command(
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
     console = Console()
-    variants = [Variant("rtc", rtc_checkpoint, "rtc"), Variant("no-rtc", no_rtc_checkpoint, "naive")]
+    variants = [Variant(f"{name}{f'-blend{b}' if b else ''}", ck, mode, b) for b in blend_steps
+                for name, ck, mode in (("rtc", rtc_checkpoint, "rtc"), ("no-rtc", no_rtc_checkpoint, "naive"))]
     try:
         res = run_ablation(variants, names, trials, out, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
-                           progress=lambda v, tr: console.print(f"{v}: {tr.task} seed {tr.seed}: {tr.reason}"))
+                           progress=lambda v, tr: console.print(f"{v}: {tr.task} seed {tr.seed}: {tr.reason}"),
+                           noise_scale=noise_scale)
     except EvalError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)

@@ -23,8 +23,8 @@ from services.controller.calibration import HandEyeCalibration
 from services.controller.hand import HandFK
 from services.controller.ik import ArmIK, IKConfig
 from services.controller.robot_model import RobotFK
-from services.teleop.arbiter import Arbiter, Mode, RobotView
-from services.teleop.rtc import ChunkRequest
+from services.teleop.arbiter import Arbiter, ArbiterConfig, Mode, RobotView
+from services.teleop.rtc import ChunkRequest, RtcSchedule
 from shared import robot, schemas
 from shared.geometry import transform_to_pose
 from shared.layout import change_frame, state_vector
@@ -65,10 +65,11 @@ class ArbiterService(Service):
     name = "arbiter"
 
     def __init__(self, node: Any, *, mode: str = "teleop", rate_hz: float = 100.0, policy: bool = True,
-                 **options: Any) -> None:
+                 blend_steps: int = 0, **options: Any) -> None:
         super().__init__(node, **options)
         self.cal = HandEyeCalibration.factory()
-        self.core = Arbiter(policy=None)
+        # blend_steps: chunk-seam cross-fade of the RTC executor (services/teleop/rtc.py)
+        self.core = Arbiter(ArbiterConfig(schedule=RtcSchedule(blend=int(blend_steps))), policy=None)
         self.core.clock_ns = time.time_ns  # frames and chunks are stamped with the wall clock on the bus
         self.want_policy = bool(policy)
         self.period = 1.0 / float(rate_hz)

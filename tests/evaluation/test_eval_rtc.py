@@ -38,8 +38,12 @@ def _path_source(seam_jump: float):
     return fn
 
 
-def _run(seam_jump: float) -> dict:
-    stack = RobotStack(image_size=None, policy=FunctionPolicy(_path_source(seam_jump), latency_steps=4))
+def _run(seam_jump: float, blend: int = 0) -> dict:
+    from services.teleop.arbiter import ArbiterConfig
+    from services.teleop.rtc import RtcSchedule
+
+    stack = RobotStack(image_size=None, policy=FunctionPolicy(_path_source(seam_jump), latency_steps=4),
+                       arbiter=ArbiterConfig(schedule=RtcSchedule(blend=blend)))
     trace = ExecutionTrace()
     stack.run_episode("press_button", 0, driver="policy", max_time=4.0, stop_on_success=False,
                       on_tick=lambda st, out: trace.on_tick(st.arbiter, out))
@@ -59,6 +63,13 @@ def test_jumping_chunks_show_seam_jerk():
     ex = _run(0.01)
     assert ex["pauses"] == 0
     assert ex["jerk_ratio"] > 3.0, ex
+
+
+def test_seam_blending_removes_most_of_the_seam_jerk_on_the_control_path():
+    raw, blended = _run(0.01), _run(0.01, blend=12)
+    assert blended["pauses"] == 0
+    assert blended["jerk_boundary"] < 0.2 * raw["jerk_boundary"], (raw, blended)
+    assert blended["jerk_all"] < 0.5 * raw["jerk_all"], "not moved into the chunk: removed"
 
 
 def test_ablation_runs_both_variants_on_the_same_seeds(tmp_path):
