@@ -71,7 +71,7 @@ services:
 
   simulator:
     <<: *image
-    command: ["egosteer", "run", "simulator", "--set", "task=pick_up_object", "--set", "width=320", "--set", "height=240"]
+    command: ["egosteer", "run", "simulator", "--set", "task=pick_up_object", "--set", "width=128", "--set", "height=96"]
     environment:
       <<: *bus-env
       MUJOCO_GL: egl
@@ -117,7 +117,7 @@ services:
 
   arbiter:
     <<: *image
-    command: ["egosteer", "run", "arbiter", "--set", "mode=teleop"]
+    command: ["egosteer", "run", "arbiter", "--set", "mode=teleop", "--set", "blend_steps=12"]
     environment:
       <<: *bus-env
     depends_on: [router, controller]

@@ -24,8 +24,9 @@ from shared.bus.config import BusConfig
 from shared.bus.node import Node
 
 
-#: (task, seed) of the demo's episodes: tasks the committed checkpoint was trained on, held-out seeds
-DEMO_EPISODES: tuple[tuple[str, int], ...] = (("pick_up_object", 10_000), ("press_button", 10_000), ("lift_box", 10_000))
+#: (task, seed) of the demo's episodes, held-out seeds: the committed checkpoint's two best tasks in
+#: the in-process evaluation (lift_box 65-75 %, close_laptop 55-60 %) and one it does not do yet
+DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_000), ("pick_up_object", 10_000))
 
 
 def run_demo(duration: float = 3.0, port: int | None = None, say=print,

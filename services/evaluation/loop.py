@@ -126,28 +126,63 @@ TINY_CPU_DAGGER_OVERRIDES: dict[str, Any] = {
     "optim.warmup_steps": 20, "optim.backbone_warmup_steps": 20,
 }
 
-#: The recipe of the stack's committed checkpoint (models/egosteer-tiny-sim): tasks, data, schedule.
-#: Training reads services/trainer/recipes/posttrain-tiny.yaml with these settings on top. The world
-#: model is off: its targets come from a DINOv3 teacher, and offline there is only a randomly
-#: initialised tiny one whose features teach nothing; its share of the step goes to a wider action
-#: expert (128 wide instead of 64: the 64-wide expert's chunks stayed rough, see models/README.md).
-SIM_RECIPE: dict[str, Any] = {
+#: The first recipe of the stack's checkpoint (2026-12-14): one post-training stage on
+#: services/trainer/recipes/posttrain-tiny.yaml. The world model is off: its targets come from a DINOv3
+#: teacher, and offline there is only a randomly initialised tiny one whose features teach nothing; its
+#: share of the step goes to a wider action expert (128 wide instead of 64: the 64-wide expert's chunks
+#: stayed rough, see models/README.md). 0/18 in a spot check; kept to rebuild the old weights.
+SIM_RECIPE_V1: dict[str, Any] = {
+    "name": "egosteer-tiny-sim v1",
     "tasks": ["pick_up_object", "press_button", "lift_box", "open_drawer", "handover", "stack_cubes"],
     "demos": 50,
     "image_size": (96, 72),
-    "config": "services/trainer/recipes/posttrain-tiny.yaml",
-    "set": {
-        "optim.steps": 3000, "optim.batch_size": 16, "checkpoint.every": 500,
-        "parallel.cpu_threads": 1, "data.num_workers": 1,
-        "model.overrides": {"world_model": {"enabled": False},
-                            "action_expert": {"hidden_size": 128, "intermediate_size": 256, "num_heads": 4}},
-    },
+    "stages": [{
+        "name": "posttrain", "recipe": "posttrain", "config": "services/trainer/recipes/posttrain-tiny.yaml",
+        "set": {
+            "optim.steps": 3000, "optim.batch_size": 16, "checkpoint.every": 500,
+            "parallel.cpu_threads": 1, "data.num_workers": 1,
+            "model.overrides": {"world_model": {"enabled": False},
+                                "action_expert": {"hidden_size": 128, "intermediate_size": 256, "num_heads": 4}},
+        },
+    }],
 }
+
+_SIM_YAML = "services/trainer/recipes/posttrain-tiny-sim.yaml"
+_LR = lambda x: {"backbone": x, "action_expert": x, "world_model": x}  # noqa: E731 - one rate for every group
+
+#: The recipe of the weights the stack serves now (models/egosteer-tiny-sim, 2026-12-17): the
+#: sessions-6/7/8 chain of benchmarks/README.md as one build. 100 scripted demonstrations per task at
+#: 128x96 -> post-train 6000 steps (posttrain-tiny-sim.yaml) -> 7000 more from those weights on a fresh
+#: cosine from 2e-4 -> one DAgger round (16 attempts per task, the operator takes over after 3 s
+#: without progress and finishes) -> 3000 refinement steps on demonstrations + intervention segments
+#: (weight 3). About 5 h on one core of this CPU; the committed weights make the stack start at once.
+SIM_RECIPE_V2: dict[str, Any] = {
+    "name": "egosteer-tiny-sim v2",
+    "tasks": ["pick_up_object", "ball_in_bucket", "press_button", "open_drawer", "close_laptop", "lift_box"],
+    "demos": 100,
+    "image_size": (128, 96),
+    "stages": [
+        {"name": "posttrain", "recipe": "posttrain", "config": _SIM_YAML, "set": {"optim.steps": 6000}},
+        {"name": "continue", "recipe": "posttrain", "config": _SIM_YAML,
+         "set": {"optim.steps": 7000, "optim.lr": _LR(2e-4), "optim.warmup_steps": 200,
+                 "optim.backbone_warmup_steps": 200, "data.norm_stats": "checkpoint"}},
+        {"name": "dagger", "recipe": "dagger", "config": _SIM_YAML,
+         "dagger_round": {"attempts": 16, "seed0": 20_000, "stall_s": 3.0, "noise_scale": 0.0, "weight": 3.0},
+         "set": {"optim.steps": 3000, "optim.lr": _LR(1e-4), "optim.warmup_steps": 100,
+                 "optim.backbone_warmup_steps": 100, "data.norm_stats": "checkpoint", "checkpoint.every": 500}},
+    ],
+}
+
+SIM_RECIPE = SIM_RECIPE_V2  # the committed weights; SIM_RECIPE_V1 rebuilds the first ones
 
 
 def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, recipe: dict[str, Any] | None = None,
-                         demos_glob: str | None = None, say: Callable[[str], None] = print) -> Path:
-    """Collect scripted demonstrations (or use ``demos_glob``), post-train egosteer-tiny; the policy lands in ``out``."""
+                         demos_glob: str | None = None, say: Callable[[str], None] = print,
+                         steps_scale: float = 1.0) -> Path:
+    """Collect scripted demonstrations (or use ``demos_glob``), run the recipe's training stages (each
+    from the previous stage's weights; a stage with ``dagger_round`` first deploys them with a watching
+    operator and adds the intervention segments to its data); the final policy lands in ``out``.
+    ``steps_scale`` shortens every stage (tests: the whole chain in minutes)."""
     import glob
     import tempfile
 
@@ -169,12 +204,45 @@ def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, re
         demos = collect(r["tasks"], r["demos"], out_dir=work / "demos", image_size=tuple(r["image_size"]))
         shards = demos.shards
         say(f"[recipe] {json.dumps(demos.by_task())}")
-    cfg = load_config(r["config"], overrides={**r["set"], "run_dir": str(work / "posttrain"),
-                                              "data.datasets": [{"name": "robot", "shards": list(shards), "weight": 1}]})
-    say(f"[recipe] post-training for {cfg.optim.steps} steps in {work / 'posttrain'}")
-    res = train(cfg)
-    recipe_json = json.dumps({**r, "demo_shards": [Path(x).name for x in shards]}, indent=1, default=list)
-    return install_checkpoint(res.checkpoint, out, extra={"recipe.json": recipe_json})
+    checkpoint: Path | None = None
+    log: list[dict[str, Any]] = []
+    for k, st in enumerate(r["stages"], 1):
+        datasets = [{"name": "robot", "shards": list(shards), "weight": 1}]
+        dr = st.get("dagger_round")
+        if dr:
+            from services.evaluation.dagger import dagger_round
+            from services.teleop.scripted.operator import InterventionPlan
+
+            if checkpoint is None:
+                raise ValueError(f"stage {st['name']!r}: a DAgger round needs a trained policy from an earlier stage")
+            say(f"[recipe] stage {k}/{len(r['stages'])} {st['name']}: DAgger round, {dr['attempts']} attempts per task")
+            plan = InterventionPlan(on_stall=True, stall_s=float(dr["stall_s"]), handback_after=dr.get("handback_after"),
+                                    max_interventions=1)
+            dag = dagger_round(checkpoint, r["tasks"], int(dr["attempts"]), work / f"{st['name']}_round", seed0=int(dr["seed0"]),
+                               plan=plan, image_size=tuple(r["image_size"]), noise_scale=dr.get("noise_scale"))
+            say(f"[recipe]     {dag.interventions} interventions -> {dag.segments} segments ({dag.segment_frames} frames)")
+            log.append({"stage": st["name"], "dagger_round": {"interventions": dag.interventions, "segments": dag.segments,
+                                                              "segment_frames": dag.segment_frames}})
+            if dag.shards:
+                datasets.append({"name": "dagger", "shards": list(dag.shards), "weight": float(dr.get("weight", 3.0)),
+                                 "segments": "intervention"})
+        sets = dict(st["set"])
+        if steps_scale != 1.0:
+            sets["optim.steps"] = max(1, int(round(sets.get("optim.steps", 1000) * steps_scale)))
+            for key in ("optim.warmup_steps", "optim.backbone_warmup_steps"):
+                sets[key] = max(1, int(round(sets.get(key, 100) * steps_scale)))
+            sets["checkpoint.every"] = sets["optim.steps"]  # only the stage's last weights
+        overrides = {**sets, "run_dir": str(work / st["name"]), "data.datasets": datasets}
+        if checkpoint is not None:
+            overrides["init.checkpoint"] = str(checkpoint)
+        cfg = load_config(st["config"], recipe=st.get("recipe"), overrides=overrides)
+        say(f"[recipe] stage {k}/{len(r['stages'])} {st['name']}: {cfg.recipe} for {cfg.optim.steps} steps in {work / st['name']}")
+        res = train(cfg)
+        checkpoint = Path(res.checkpoint)
+        log.append({"stage": st["name"], "steps": cfg.optim.steps, "checkpoint": str(checkpoint)})
+    assert checkpoint is not None, "a recipe has at least one stage"
+    recipe_json = json.dumps({**r, "demo_shards": [Path(x).name for x in shards], "built": log}, indent=1, default=list)
+    return install_checkpoint(checkpoint, out, extra={"recipe.json": recipe_json})
 
 
 def install_checkpoint(src: Path | str, out: Path | str, extra: dict[str, str] | None = None) -> Path:

@@ -164,6 +164,7 @@ class BusMonitor:
                     "for_s": now - i.since,
                     "state": i.status.state if i.status else "",
                     "rejects": sum(i.status.rejects.values()) if i.status else 0,
+                    "rejects_by_cause": dict(i.status.rejects) if i.status else {},
                 }
                 for i in sorted(self.services.values(), key=lambda i: (i.service, i.instance))
             ]
@@ -205,7 +206,9 @@ def render_text(snap: dict[str, Any], prefix: str = "") -> str:
     """Plain-text snapshot for ``--once`` in scripts (stable, grep-able)."""
     lines = ["SERVICES"]
     for s in snap["services"]:
-        lines.append(f"  {s['service']:<16} {s['instance']:<28} {'alive' if s['alive'] else 'gone':<6} {s['state']:<9} rejects={s['rejects']}")
+        causes = ", ".join(f"{k.rsplit('/', 1)[-1]} {v}" for k, v in sorted(s.get("rejects_by_cause", {}).items()))
+        lines.append(f"  {s['service']:<16} {s['instance']:<28} {'alive' if s['alive'] else 'gone':<6} {s['state']:<9} "
+                     f"rejects={s['rejects']}" + (f" ({causes})" if causes else ""))
     lines.append("TOPICS")
     for t in snap["topics"]:
         lat = f"{t['latency_p50_ms']:.2f}ms" if t["latency_p50_ms"] is not None else "-"

@@ -43,7 +43,7 @@ def init(
 def ensure(
     out: Annotated[Path, typer.Option(help="checkpoint directory the stack serves")],
     source: Annotated[Path, typer.Option("--from", help="a committed checkpoint to copy when present")] = Path("models/egosteer-tiny-sim"),
-    build: Annotated[bool, typer.Option(help="if neither exists, build it with the sim recipe (collect + post-train)")] = True,
+    build: Annotated[bool, typer.Option(help="if neither exists, build it with the sim recipe (hours on a CPU)")] = True,
 ) -> None:
     """Make sure ``out`` holds the stack's trained checkpoint: keep it, copy ``--from``, or build it.
 
@@ -58,8 +58,12 @@ def ensure(
     if (out / "config.json").is_file():
         try:
             read_config(out)
-            typer.echo(f"{out} already holds a checkpoint; leaving it")
-            return
+            if _stale_recipe_copy(out, source):
+                typer.echo(f"{out} is an older copy of {source} (recipe.json, other weights); updating it")
+                shutil.rmtree(out)
+            else:
+                typer.echo(f"{out} already holds a checkpoint; leaving it")
+                return
         except CheckpointError as e:
             typer.echo(f"{out} holds an unreadable checkpoint ({e}); replacing it", err=True)
             shutil.rmtree(out)
@@ -80,13 +84,28 @@ def ensure(
     typer.echo(f"wrote {d}")
 
 
+def _stale_recipe_copy(out: Path, source: Path) -> bool:
+    """``out`` was installed from a committed recipe checkpoint (it has ``recipe.json``) and the committed
+    weights have changed since: a checkpoint a user put there by hand (no recipe.json) is never touched."""
+    import hashlib
+
+    def digest(d: Path) -> str | None:
+        f = d / "model.safetensors"
+        return hashlib.sha256(f.read_bytes()).hexdigest() if f.is_file() else None
+
+    if not (out / "recipe.json").is_file() or not (source / "config.json").is_file():
+        return False
+    return digest(out) != digest(source)
+
+
 @app.command("build-sim")
 def build_sim(
     out: Annotated[Path, typer.Option(help="where the trained policy checkpoint goes")] = Path("models/egosteer-tiny-sim"),
     work: Annotated[Optional[Path], typer.Option(help="demonstrations and the training run (default: a temp dir)")] = None,
     demos: Annotated[Optional[str], typer.Option(help="use these demonstration shards (glob) instead of collecting")] = None,
 ) -> None:
-    """The stack's checkpoint from scratch: scripted demonstrations -> post-trained egosteer-tiny."""
+    """The stack's checkpoint from scratch (``SIM_RECIPE`` in services/evaluation/loop.py): scripted
+    demonstrations -> post-training stages -> a DAgger round -> refinement. ~5 h on one CPU core."""
     from services.evaluation.loop import build_sim_checkpoint
 
     typer.echo(f"wrote {build_sim_checkpoint(out, work, demos_glob=demos)}")
