@@ -11,9 +11,10 @@
 #   (masked 75 %, the model did not use it: shuffling the states across a batch cost 1-3 mm);
 # - the backbone learns at the expert's rate (it is randomly initialised, not a pretrained VLM);
 # - world model off: offline its teacher is a random tiny DINOv3, whose features carry no information.
-# An experiment, not yet the stack's recipe (models/README.md): on 597 demonstrations of 6 tasks, run to
-# step 6000 in two sittings (2026-12-16), 1/9 in a closed-loop spot check; continued 7000 steps from there
-# (2026-12-17, fresh cosine from 2e-4): 22/120 on the 6 tasks x 20 trials; benchmarks/README.md ("Session 6", "Session 7").
+# The first two stages of the stack's checkpoint (SIM_RECIPE_V2, models/README.md): on 597 demonstrations
+# of 6 tasks, 6000 steps (2026-12-16), then 7000 more on a fresh cosine from 2e-4 (2026-12-17; 22/120 on
+# the 6 tasks x 20 trials), then a DAgger round and 3000 refinement steps with this file and
+# `egosteer train dagger` (25/120); benchmarks/README.md, "Session 6" to "Session 8".
 recipe: posttrain
 run_dir: runs/posttrain-tiny-sim
 seed: 0
