@@ -160,7 +160,7 @@ def dagger_round_command(
     the attempt stalls, corrects, and hands back; only the intervention segments are written.
 
     Refine on them with ``egosteer train dagger --shards robot=DEMOS --shards dagger=OUT/*.tar
-    --weight dagger=5 --segments dagger=intervention``."""
+    --weight dagger=3 --segments dagger=intervention``."""
     import json
     import time
     from dataclasses import asdict
