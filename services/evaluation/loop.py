@@ -148,7 +148,9 @@ SIM_RECIPE_V1: dict[str, Any] = {
 }
 
 _SIM_YAML = "services/trainer/recipes/posttrain-tiny-sim.yaml"
-_LR = lambda x: {"backbone": x, "action_expert": x, "world_model": x}  # noqa: E731 - one rate for every group
+def _LR(x: float) -> dict[str, float]:
+    """One learning rate for every parameter group (the backbone is trained from scratch here)."""
+    return {"backbone": x, "action_expert": x, "world_model": x}
 
 #: The recipe of the weights the stack serves now (models/egosteer-tiny-sim, 2026-12-17): the
 #: sessions-6/7/8 chain of benchmarks/README.md as one build. 100 scripted demonstrations per task at

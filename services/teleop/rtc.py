@@ -198,6 +198,8 @@ class ChunkExecutor:
             old = self._plan.get(t)
             w = sch.blend_weight(i - req.delay)
             if w < 1.0 and old is not None:
+                # linear in all 48 dims: the 6-D rotations of two nearby plans stay close, and every
+                # consumer re-orthonormalises a 6-D rotation (shared.geometry rot6d_to_matrix)
                 action = old.action + w * (a[i] - old.action)
                 self.stats.blended_steps += 1
             self._plan[t] = _Planned(action, self._chunk_seq, fallback=i >= sch.keep)
