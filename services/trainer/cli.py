@@ -154,7 +154,8 @@ def inspect(config: ConfigOpt = None, shards: ShardsOpt = [], weight: WeightOpt 
         cfg = load_config(config, overrides=ov)
         paths = validate_paths(cfg)
         warn = WarnOnce()
-        specs = build_datasets(cfg.data.datasets, paths, cfg.data.index_cache or tempfile.mkdtemp(), warn)
+        specs = build_datasets(cfg.data.datasets, paths, cfg.data.index_cache or tempfile.mkdtemp(), warn,
+                               balance=cfg.data.balance)
     except ConfigError as e:
         typer.echo(f"refused: {e}", err=True)
         raise typer.Exit(2)
@@ -195,7 +196,8 @@ def norm_stats(out: Annotated[Path, typer.Option(help="norm_stats.json to write"
     ov = _overrides(None, shards, [], [], None, None, None, set_, None, None)
     try:
         cfg = load_config(config, overrides=ov)
-        specs = build_datasets(cfg.data.datasets, validate_paths(cfg), cfg.data.index_cache or tempfile.mkdtemp())
+        specs = build_datasets(cfg.data.datasets, validate_paths(cfg), cfg.data.index_cache or tempfile.mkdtemp(),
+                               balance=cfg.data.balance)
     except ConfigError as e:
         typer.echo(f"refused: {e}", err=True)
         raise typer.Exit(2)

@@ -49,6 +49,7 @@ class DatasetConfig:
     shards: list[str] = field(default_factory=list)  # paths, globs, or "@file" listing one per line
     weight: float = 1.0  # the paper's quality score w_i in [1, 10]
     segments: Literal["all", "intervention"] = "all"  # "intervention": only DAgger correction frames
+    tasks: list[str] = field(default_factory=list)  # only episodes of these tasks (meta source.task); [] = all
 
 
 @dataclass
@@ -65,6 +66,10 @@ class DataConfig:
     norm_stats: str = "compute"  # "compute" | "checkpoint" | path to a norm_stats.json
     norm_stats_samples: int = 4096  # random (episode, t) draws for the percentiles
     index_cache: str | None = None  # where shard indexes are cached (default: run_dir/index)
+    # "dataset": each dataset's share is weight * sqrt(frames) (the paper). "task": every task gets the
+    # same share, split inside the task over the datasets that have it by weight * sqrt(frames), so
+    # adding DAgger segments for some tasks does not starve the others (see services/trainer/data.py).
+    balance: Literal["dataset", "task"] = "dataset"
 
 
 @dataclass
@@ -205,6 +210,10 @@ class TrainConfig:
                 raise ConfigError(f"dataset {d.name!r}: weight must be > 0 (the paper uses 1..10)")
             if d.segments not in ("all", "intervention"):
                 raise ConfigError(f"dataset {d.name!r}: segments must be 'all' or 'intervention'")
+            if not isinstance(d.tasks, list) or not all(isinstance(t, str) and t for t in d.tasks):
+                raise ConfigError(f"dataset {d.name!r}: tasks must be a list of task names")
+        if dt.balance not in ("dataset", "task"):
+            raise ConfigError(f"data.balance must be 'dataset' or 'task', not {dt.balance!r}")
         if self.recipe not in ("pretrain", "posttrain", "dagger"):
             raise ConfigError(f"recipe must be pretrain, posttrain or dagger, not {self.recipe!r}")
         if self.recipe == "dagger" and not self.init.checkpoint:

@@ -22,6 +22,7 @@ one process with S = 2 and two accumulation steps: that is what the distributed 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -488,10 +489,12 @@ class DataFeed:
 
 # ---------------------------------------------------------------------- setup
 def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache_dir: str | None,
-                   warn: WarnOnce | None = None) -> list[DatasetSpec]:
+                   warn: WarnOnce | None = None, balance: str = "dataset") -> list[DatasetSpec]:
     """Index every shard; drop corrupt shards and frameless datasets with a counted warning.
 
-    Raises ``ValueError`` when nothing usable is left (refused before training starts).
+    A dataset with ``tasks`` keeps only those tasks' episodes. ``balance="task"`` splits every
+    dataset by task (see :func:`balance_by_task`). Raises ``ValueError`` when nothing usable is left
+    (refused before training starts).
     """
     from services.trainer.episodes import load_index
 
@@ -499,6 +502,7 @@ def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache
     specs: list[DatasetSpec] = []
     for dc in datasets:
         usable: list[ShardIndex] = []
+        keep = set(getattr(dc, "tasks", None) or [])
         for p in shard_paths[dc.name]:
             idx = load_index(p, dc.segments, cache_dir)
             for cause, n in idx.skipped.items():
@@ -507,20 +511,62 @@ def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache
             if idx.error is not None:
                 warn("corrupt_shard", f"{p}: {idx.error}")
                 continue
+            if keep:
+                idx = _only_tasks(idx, keep)
+                if not idx.episodes:
+                    continue  # a shard of other tasks: not an error
             if idx.anchors == 0:
                 warn("empty_shard", f"{p}: no usable frames")
                 continue
             usable.append(idx)
         spec = DatasetSpec(dc.name, float(dc.weight), dc.segments, usable)
         if spec.frames == 0 or not usable:
-            warn("empty_dataset", f"dataset {dc.name!r} has zero usable frames ({len(shard_paths[dc.name])} shards)")
+            what = f" of tasks {sorted(keep)}" if keep else ""
+            warn("empty_dataset", f"dataset {dc.name!r} has zero usable frames{what} ({len(shard_paths[dc.name])} shards)")
             continue
         specs.append(spec)
     if not specs:
         from services.trainer.config import ConfigError
 
         raise ConfigError("no dataset has usable frames: nothing to train on (see the warnings above)")
+    if balance == "task":
+        specs = balance_by_task(specs)
+    elif balance != "dataset":
+        raise ValueError(f"balance must be 'dataset' or 'task', not {balance!r}")
     return specs
+
+
+def _only_tasks(idx: ShardIndex, tasks: set[str]) -> ShardIndex:
+    """A copy of ``idx`` with only the episodes of ``tasks`` (episode numbers are per copy)."""
+    return dataclasses.replace(idx, episodes=[e for e in idx.episodes if e.task in tasks])
+
+
+def balance_by_task(specs: list[DatasetSpec]) -> list[DatasetSpec]:
+    """One dataset per (dataset, task), weighted so that every task has the same share.
+
+    Inside a task the datasets that have it split its share as the paper's mixture would
+    (``weight * sqrt(frames)`` of that task's frames). Why: DAgger segments exist mostly for the
+    tasks the policy fails, so a dataset-level weight on them cuts the share of the tasks it already
+    does well (measured in session 8: lift_box 17/20 -> 13/20). Episodes without a task name form
+    the task "". Returned weights are chosen so that ``sampling_weight`` equals the target share.
+    """
+    parts: dict[str, list[DatasetSpec]] = {}
+    for s in specs:
+        by_task: dict[str, list[ShardIndex]] = {}
+        for sh in s.shards:
+            for t in sorted({e.task for e in sh.episodes}):
+                sub = _only_tasks(sh, {t})
+                if sub.anchors:
+                    by_task.setdefault(t, []).append(sub)
+        for t, shards in by_task.items():
+            parts.setdefault(t, []).append(DatasetSpec(f"{s.name}/{t or 'untasked'}", s.weight, s.segments, shards))
+    out: list[DatasetSpec] = []
+    for t in sorted(parts):
+        inside = np.array([p.sampling_weight for p in parts[t]], dtype=np.float64)
+        for p, q in zip(parts[t], inside / inside.sum()):
+            share = float(q) / len(parts)
+            out.append(DatasetSpec(p.name, share / math.sqrt(p.frames), p.segments, p.shards))
+    return out
 
 
 def mixture_table(specs: list[DatasetSpec]) -> list[dict[str, Any]]:

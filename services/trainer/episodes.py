@@ -41,7 +41,7 @@ from services.curation.episode_format import Episode, decode_mp4, sample_to_epis
 
 log = logging.getLogger("egosteer.trainer.data")
 
-INDEX_VERSION = 2
+INDEX_VERSION = 3
 HEAD = "head"
 REQUIRED_MEMBERS = ("meta.json", "t_c_w.npy", "state.npy", "action.npy", "hand_valid.npy", "timestamps.npy", "rgb.mp4")
 NPY_MEMBERS = ("meta.json", "t_c_w.npy", "state.npy", "action.npy", "hand_valid.npy", "timestamps.npy",
@@ -76,6 +76,7 @@ class EpisodeEntry:
     members: dict[str, tuple[int, int]]  # field -> (data offset, size) in the tar
     num_frames: int
     anchors: int  # usable anchor frames (all but the last, or the intervention frames)
+    task: str = ""  # meta.json source.task (robot and sim episodes); "" where the source names none
 
 
 @dataclass
@@ -99,13 +100,13 @@ class ShardIndex:
         return {
             "version": INDEX_VERSION, "path": self.path, "size": self.size, "mtime_ns": self.mtime_ns,
             "error": self.error, "skipped": self.skipped,
-            "episodes": [[e.key, e.num_frames, e.anchors, e.members] for e in self.episodes],
+            "episodes": [[e.key, e.num_frames, e.anchors, e.members, e.task] for e in self.episodes],
         }
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "ShardIndex":
-        eps = [EpisodeEntry(k, {f: (int(o), int(s)) for f, (o, s) in m.items()}, int(n), int(a))
-               for k, n, a, m in d["episodes"]]
+        eps = [EpisodeEntry(k, {f: (int(o), int(s)) for f, (o, s) in m.items()}, int(n), int(a), str(t))
+               for k, n, a, m, t in d["episodes"]]
         return cls(d["path"], int(d["size"]), int(d["mtime_ns"]), eps, d.get("error"), dict(d.get("skipped") or {}))
 
 
@@ -178,7 +179,9 @@ def index_shard(path: str, segments: str = "all") -> ShardIndex:
                         continue
                     iv = _load_npy(_read_range(f, *m["intervention.npy"]))
                 a = int(_anchor_mask(n, iv).sum())
-                idx.episodes.append(EpisodeEntry(key, m, n, a))
+                src = meta.get("source")
+                task = (src.get("task") if isinstance(src, dict) else None) or ""
+                idx.episodes.append(EpisodeEntry(key, m, n, a, str(task)))
     except Exception as e:  # noqa: BLE001 - tarfile, json and numpy raise many types for bad bytes
         idx.episodes = []
         idx.error = f"{type(e).__name__}: {e}"

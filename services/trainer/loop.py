@@ -194,7 +194,7 @@ class Trainer:
         specs = None
         if info.is_main:
             cache = cfg.data.index_cache or str(self.run_dir / "index")
-            specs = build_datasets(cfg.data.datasets, shard_paths, cache, self.warn)
+            specs = build_datasets(cfg.data.datasets, shard_paths, cache, self.warn, balance=cfg.data.balance)
             for row in mixture_table(specs):
                 log.info("dataset %(dataset)s: %(shards)d shards, %(episodes)d episodes, %(frames)d frames, "
                          "weight %(weight)g -> p = %(probability).4f", row)

@@ -270,3 +270,64 @@ def test_robot_episodes_from_the_recorder_give_both_cameras(tmp_path, tiny_cfg):
                                relative_camera_motion(le.T_c_w["chest"][10], le.T_c_w["chest"][39]))
     out = default_transform(tiny_cfg, NormStats.identity())(raw, train=False)
     assert out["camera_present"].tolist() == [True, True] and out["wm_camera_valid"].tolist() == [True, True]
+
+
+def _task_shard(path, tasks_and_frames, seed):
+    """One shard whose episodes name their task in meta source.task, as the sim recorder writes it."""
+    from services.curation.episode_format import make_key, write_shard
+    from services.trainer.synthetic import synthetic_episode
+
+    eps = []
+    for i, (task, n) in enumerate(tasks_and_frames):
+        ep = synthetic_episode(make_key(f"{task}-{seed}", 0, i), n, (64, 64), seed=seed * 1000 + i)
+        ep.source = {"dataset": "egosteer-sim", "task": task, "seed": i}
+        eps.append(ep)
+    write_shard(str(path), eps)
+    return str(path)
+
+
+def test_task_filter_and_task_balance(tmp_path, tiny_cfg):
+    """A DAgger-like mixture: demos of two tasks (3:1 frames) + segments of task b only. With
+    balance="task" both tasks get half of the draws, and inside b the two datasets split by
+    w * sqrt(n); a tasks filter keeps only the named task's episodes."""
+    from services.trainer.config import DatasetConfig
+
+    demo = _task_shard(tmp_path / "demo.tar", [("a", 60), ("a", 60), ("a", 60), ("b", 60)], 1)
+    dag = _task_shard(tmp_path / "dag.tar", [("b", 30), ("b", 31)], 2)
+    ds = [DatasetConfig("robot", [demo], 1.0), DatasetConfig("dagger", [dag], 3.0)]
+    paths = {"robot": [demo], "dagger": [dag]}
+
+    plain = build_datasets(ds, paths, str(tmp_path / "idx"))
+    assert [s.name for s in plain] == ["robot", "dagger"]
+    p_plain = mixture_probabilities(plain)
+
+    bal = build_datasets(ds, paths, str(tmp_path / "idx"), balance="task")
+    names = [s.name for s in bal]
+    assert names == ["robot/a", "robot/b", "dagger/b"]
+    p = dict(zip(names, mixture_probabilities(bal)))
+    assert p["robot/a"] == pytest.approx(0.5)
+    assert p["robot/b"] + p["dagger/b"] == pytest.approx(0.5)
+    n_rb, n_db = 60, 30 + 31
+    assert p["dagger/b"] / p["robot/b"] == pytest.approx(3.0 * math.sqrt(n_db) / math.sqrt(n_rb))
+    assert p["robot/a"] > p_plain[0] * 3 / 4  # task a no longer starved by the segments
+    for s in bal:  # every per-task dataset holds only its task's episodes
+        assert {e.task for sh in s.shards for e in sh.episodes} == {s.name.split("/")[1]}
+    st = DatasetStream(bal[2], 2, [0], SampleAssembler(tiny_cfg), seed=0, stream=0, window=2, keep_prob=1.0,
+                       max_delay=0, warn=WarnOnce())
+    ref, _ = st.next()
+    assert bal[2].shards[ref[1]].episodes[ref[2]].key.startswith("b-2")
+
+    only_a = build_datasets([DatasetConfig("robot", [demo], 1.0, tasks=["a"])], {"robot": [demo]}, None)
+    assert [e.task for sh in only_a[0].shards for e in sh.episodes] == ["a", "a", "a"]
+    warn = WarnOnce()
+    with pytest.raises(ValueError, match="no dataset has usable frames"):
+        build_datasets([DatasetConfig("robot", [demo], 1.0, tasks=["zzz"])], {"robot": [demo]}, None, warn)
+    assert warn.counts["empty_dataset"] == 1
+
+
+def test_balance_is_validated():
+    from services.trainer.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="data.balance"):
+        load_config(None, recipe="posttrain", overrides={"data.datasets": [{"name": "r", "shards": ["x.tar"]}],
+                                                          "data.balance": "episode"})
