@@ -12,7 +12,8 @@ the robot model's factory calibration), ``rate_hz`` (100), ``target_timeout_s`` 
 (true: the loop thread asks for SCHED_FIFO, falling back to a lower nice value; ``spin_s`` 0.002 of each
 slot is spun instead of slept, :class:`shared.realtime.RateLoop`). Measured beside the simulator with
 both cameras at load ~4 on 2 cores: 0 misses per 10,000 ticks with this pacing against 36 with a plain
-sleep (``benchmarks/control.py --pacing both``).
+sleep (``benchmarks/control.py --pacing both``). ``clock`` ("wall"; "sim": tick every 10 ms of the
+simulator's ``sim_time`` instead, for a simulator slowed below real time, :mod:`shared.simclock`).
 Status details: loop timing (IK step p50/p99 ms, deadline misses, late starts, scheduling), the core's counters.
 """
 
@@ -32,6 +33,7 @@ from services.controller.core import Controller, ControllerConfig
 from shared import schemas
 from shared.realtime import RateLoop, raise_priority
 from shared.service import Service
+from shared.simclock import SimClock, SimTicker, parse_clock
 
 
 class ControllerService(Service):
@@ -39,8 +41,10 @@ class ControllerService(Service):
 
     def __init__(self, node: Any, *, calibration: str | None = None, rate_hz: float = 100.0,
                  target_timeout_s: float = 0.25, realtime: bool = True, spin_s: float = 0.002,
-                 **options: Any) -> None:
+                 clock: str = "wall", **options: Any) -> None:
         super().__init__(node, **options)
+        self.clock = parse_clock(clock)
+        self.sim_clock = SimClock()
         cal = HandEyeCalibration.factory() if not calibration else HandEyeCalibration.from_dict(
             json.loads(open(calibration).read()))
         self.core = Controller(cal, ControllerConfig(target_timeout_s=float(target_timeout_s)))
@@ -70,13 +74,22 @@ class ControllerService(Service):
             self._state = msg
             if last is not None and msg.sim_time + 1e-6 < last.sim_time:  # the robot was reset
                 self._need_sync = True
+        self.sim_clock.update(msg.sim_time)
+
+    def _now(self) -> float:
+        if self.clock == "sim":
+            t = self.sim_clock.now()
+            return 0.0 if t is None else t
+        return time.monotonic()
 
     def _on_target(self, msg: schemas.WristTarget | schemas.HandTarget) -> None:
         with self._lock:
             if not self._need_sync:
-                self.core.apply(msg, time.monotonic())
+                self.core.apply(msg, self._now())
 
     def run(self, stop: threading.Event) -> None:
+        if self.clock == "sim":
+            return self._run_sim(stop)
         if self.realtime:
             self.scheduling = raise_priority()
             # a woken loop thread waits for the GIL up to the switch interval (5 ms by default)
@@ -85,21 +98,32 @@ class ControllerService(Service):
         while not stop.is_set():
             now = time.monotonic()
             self.pacer.tick_started(now)
-            with self._lock:
-                if self._state is not None and self._need_sync:
-                    self.core.reset(self._state.position, now)
-                    self._need_sync = False
-                ready = self._state is not None
-                if ready:
-                    t0 = time.perf_counter()
-                    q = self.core.tick(now)
-                    self.step_ms.append((time.perf_counter() - t0) * 1e3)
-            if ready:
-                self.pub.put(schemas.JointCommand(seq=self.seq, position=q, source="controller"))
-                self.seq += 1
-                self.ticks += 1
+            self._tick(now)
             if not self.pacer.wait(stop):
                 break
+
+    def _run_sim(self, stop: threading.Event) -> None:
+        """One tick per ``period`` of simulated time (the simulator sets the pace: no wall deadlines)."""
+        ticker = SimTicker(self.sim_clock, self.period)
+        while not stop.is_set():
+            now = ticker.wait(stop)
+            if now is not None:
+                self._tick(now)
+
+    def _tick(self, now: float) -> None:
+        with self._lock:
+            if self._state is not None and self._need_sync:
+                self.core.reset(self._state.position, now)
+                self._need_sync = False
+            ready = self._state is not None
+            if ready:
+                t0 = time.perf_counter()
+                q = self.core.tick(now)
+                self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        if ready:
+            self.pub.put(schemas.JointCommand(seq=self.seq, position=q, source="controller"))
+            self.seq += 1
+            self.ticks += 1
 
     @property
     def deadline_misses(self) -> int:
@@ -108,7 +132,7 @@ class ControllerService(Service):
     def status_details(self) -> dict[str, Any]:
         ms = np.array(self.step_ms) if self.step_ms else np.zeros(1)
         return {"ticks": self.ticks, "deadline_misses": self.deadline_misses, "late_starts": self.pacer.late_starts,
-                "scheduling": self.scheduling,
+                "scheduling": self.scheduling, "clock": self.clock,
                 "step_ms_p50": round(float(np.percentile(ms, 50)), 3), "step_ms_p99": round(float(np.percentile(ms, 99)), 3),
                 **self.core.status()}
 

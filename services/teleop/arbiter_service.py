@@ -8,6 +8,10 @@ from the policy server through :class:`~services.policy.client.PolicyClient`. Pu
 every change (and at 2 Hz), ``arbiter/intervention`` at every start and end.
 
 RPC: ``start {"mode": "teleop"|"policy"}`` (begin an episode), ``stop``, ``status``.
+
+Options: ``mode``, ``rate_hz`` (100), ``policy`` (true), ``blend_steps`` (0), ``clock`` ("wall";
+"sim" ticks on ``sim/joint_state``'s simulated time, for a simulator slowed below real time: see
+:mod:`shared.simclock`).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from shared import robot, schemas
 from shared.geometry import transform_to_pose
 from shared.layout import change_frame, state_vector
 from shared.service import Service
+from shared.simclock import SimClock, SimTicker, parse_clock
 
 SIDES = ("left", "right")
 
@@ -65,8 +70,10 @@ class ArbiterService(Service):
     name = "arbiter"
 
     def __init__(self, node: Any, *, mode: str = "teleop", rate_hz: float = 100.0, policy: bool = True,
-                 blend_steps: int = 0, **options: Any) -> None:
+                 blend_steps: int = 0, clock: str = "wall", **options: Any) -> None:
         super().__init__(node, **options)
+        self.clock = parse_clock(clock)
+        self.sim_clock = SimClock()
         self.cal = HandEyeCalibration.factory()
         # blend_steps: chunk-seam cross-fade of the RTC executor (services/teleop/rtc.py)
         self.core = Arbiter(ArbiterConfig(schedule=RtcSchedule(blend=int(blend_steps))), policy=None)
@@ -98,15 +105,23 @@ class ArbiterService(Service):
         if self.want_policy:
             self.core.policy = BusPolicy(self.node)
 
+    def _now(self) -> float:
+        """Seconds on the control clock: monotonic wall time, or the simulator's time (``clock=sim``)."""
+        if self.clock == "sim":
+            t = self.sim_clock.now()
+            return 0.0 if t is None else t
+        return time.monotonic()
+
     def _on_operator(self, msg: Any) -> None:
         with self._lock:
-            self.core.on_message(msg, time.monotonic())
+            self.core.on_message(msg, self._now())
 
     def _on_state(self, msg: schemas.JointState) -> None:
         with self._lock:
             if self._state is not None and msg.sim_time + 1e-6 < self._state.sim_time:
                 self._command = None  # an episode reset: the old command is not the robot's any more
             self._state = msg
+        self.sim_clock.update(msg.sim_time)
 
     def _on_command(self, msg: schemas.JointCommand) -> None:
         with self._lock:
@@ -129,10 +144,16 @@ class ArbiterService(Service):
         return RobotView(wrists, hand_q, command_state, lambda: change_frame(self.fk.state(measured), self.cal.T_cam_base))
 
     def run(self, stop: threading.Event) -> None:
+        ticker = SimTicker(self.sim_clock, self.period) if self.clock == "sim" else None
         nxt = time.monotonic()
-        last_mode_pub = 0.0
+        last_mode_pub = -1e9
         while not stop.is_set():
-            now = time.monotonic()
+            if ticker is not None:
+                now = ticker.wait(stop)
+                if now is None:
+                    continue
+            else:
+                now = time.monotonic()
             with self._lock:
                 view = self.view()
                 out = None
@@ -143,14 +164,15 @@ class ArbiterService(Service):
                     out = self.core.tick(now, view)
             if out is not None:
                 self._publish(out, now)
-                if out.mode_changed or now - last_mode_pub > 0.5:
+                if out.mode_changed or abs(now - last_mode_pub) > 0.5:
                     self.pub_mode.put(schemas.ControlMode(mode=out.mode.value, step=out.action_step))
                     last_mode_pub = now
                 for kind, step in out.events:
                     self.pub_event.put(schemas.InterventionEvent(kind=kind, step=step))
             self.ticks += 1
-            nxt += self.period
-            stop.wait(max(0.0, nxt - time.monotonic()))
+            if ticker is None:
+                nxt += self.period
+                stop.wait(max(0.0, nxt - time.monotonic()))
 
     def _publish(self, out: Any, now: float) -> None:
         for s, T in out.wrist.items():
@@ -179,4 +201,4 @@ class ArbiterService(Service):
         return {"start": start, "stop": stop}
 
     def status_details(self) -> dict[str, Any]:
-        return {"ticks": self.ticks, **self.core.status()}
+        return {"ticks": self.ticks, "clock": self.clock, **self.core.status()}

@@ -66,3 +66,37 @@ def test_controller_service_tracks_targets_and_survives_bad_ones(bus_cfg, node):
     finally:
         stop.set()
         th.join(10)
+
+
+def test_controller_on_the_sim_clock_commands_once_per_10_ms_of_simulated_time(bus_cfg, node):
+    """``clock=sim``: the simulator sets the pace. States at a quarter of real time give one command
+    per 10 ms of *simulated* time (not 100 per wall second), and none while simulated time stands."""
+    from services.controller.service import ControllerService
+    from services.simulator.core import Simulator
+    from shared.service import run_service
+
+    stop = threading.Event()
+    th = threading.Thread(target=run_service, args=(ControllerService, bus_cfg, stop, False),
+                          kwargs={"clock": "sim"}, daemon=True)
+    th.start()
+    try:
+        assert not node.wait_for(["controller"], timeout=30)
+        sim = Simulator(image_size=None)
+        sim.reset("pick_up_object", 0)
+        js = sim.joint_state()
+        cmds: list[schemas.JointCommand] = []
+        node.subscribe(node.topics.joint_command, schemas.JointCommand, cmds.append)
+        pub_state = node.publisher(node.topics.joint_state, schemas.JointState)
+        for i in range(51):  # 0.5 s simulated in 2 s of wall time
+            pub_state.put(schemas.JointState(position=js.position, velocity=js.velocity, sim_time=0.01 * i))
+            time.sleep(0.04)
+        time.sleep(0.3)
+        n = len(cmds)
+        assert 45 <= n <= 52, f"{n} commands for 51 states 10 ms apart (wall-clocked would give ~230)"
+        time.sleep(0.5)  # simulated time stands still
+        assert len(cmds) == n
+        st = node.rpc(node.topics.rpc("controller"), "status").result
+        assert st["details"]["clock"] == "sim"
+    finally:
+        stop.set()
+        th.join(10)
