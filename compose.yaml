@@ -6,6 +6,10 @@
 #   docker compose up --scale curation-worker=4        # more curation workers
 #   docker compose --profile gpu up trainer            # GPU trainer (needs the NVIDIA runtime)
 #
+# A machine too slow for the stack in real time (2 CPU cores, no GPU) can slow the simulator and
+# put the control loops on simulated time, so every deadline holds in simulated seconds:
+#   EGOSTEER_SIM_RTF=0.5 EGOSTEER_CLOCK=sim docker compose up     (`egosteer demo` picks its own)
+#
 # x-egosteer (ignored by docker): local=false keeps a service out of `egosteer up` unless named
 # with --only; ready=alive makes the launcher wait for the service's liveliness token.
 name: egosteer
@@ -71,7 +75,8 @@ services:
 
   simulator:
     <<: *image
-    command: ["egosteer", "run", "simulator", "--set", "task=pick_up_object", "--set", "width=128", "--set", "height=96"]
+    command: ["egosteer", "run", "simulator", "--set", "task=pick_up_object", "--set", "width=128", "--set", "height=96",
+              "--set", "rtf=${EGOSTEER_SIM_RTF:-1.0}"]
     environment:
       <<: *bus-env
       MUJOCO_GL: egl
@@ -88,7 +93,7 @@ services:
   # intervention arbiter (teleop / policy / intervention, RTC chunk execution) and the recorder.
   controller:
     <<: *image
-    command: ["egosteer", "run", "controller"]
+    command: ["egosteer", "run", "controller", "--set", "clock=${EGOSTEER_CLOCK:-wall}"]
     environment:
       <<: *bus-env
     # the 100 Hz loop asks for SCHED_FIFO (shared/realtime.py); without the capability it falls
@@ -117,7 +122,8 @@ services:
 
   arbiter:
     <<: *image
-    command: ["egosteer", "run", "arbiter", "--set", "mode=teleop", "--set", "blend_steps=12"]
+    command: ["egosteer", "run", "arbiter", "--set", "mode=teleop", "--set", "blend_steps=12",
+              "--set", "clock=${EGOSTEER_CLOCK:-wall}"]
     environment:
       <<: *bus-env
     depends_on: [router, controller]

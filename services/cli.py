@@ -151,6 +151,7 @@ def demo(
     episodes: Annotated[Optional[str], typer.Option(help="comma-separated task:seed list (default: the demo's three; '' for none)")] = None,
     max_episode_s: Annotated[float, typer.Option(help="cut each episode after this many seconds")] = 15.0,
     rerun: Annotated[Optional[str], typer.Option(help="also write a Rerun recording (.rrd) of cameras, chunks and task state")] = None,
+    rtf: Annotated[Optional[float], typer.Option(help="simulator real-time factor in (0, 1]; below 1 the control loops tick on simulated time (default: 1 with 8+ cores, else 0.25)")] = None,
 ) -> None:
     """The README's main command: bring up the simulated stack, run instructed episodes, shut down."""
     from services.demo import DEMO_EPISODES, run_demo
@@ -163,7 +164,10 @@ def demo(
         except ValueError:
             typer.echo(f"error: --episodes takes task:seed pairs, got {episodes!r}", err=True)
             raise typer.Exit(2)
-    raise typer.Exit(run_demo(duration=duration, port=port, episodes=eps, max_episode_s=max_episode_s, rerun=rerun))
+    if rtf is not None and not 0 < rtf <= 1.0:
+        typer.echo(f"error: --rtf must be in (0, 1], got {rtf}", err=True)
+        raise typer.Exit(2)
+    raise typer.Exit(run_demo(duration=duration, port=port, episodes=eps, max_episode_s=max_episode_s, rerun=rerun, rtf=rtf))
 
 
 @app.command()

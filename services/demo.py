@@ -9,6 +9,10 @@ their outcomes and what the monitor saw (services alive, topic rates incl. camer
 decode errors), and shuts everything down cleanly. ``--rerun FILE.rrd`` also records the cameras,
 chunks and task states for the Rerun viewer.
 
+On a small machine (fewer than 8 CPU cores) the simulator runs below real time (``rtf``, see
+:func:`default_rtf`) and the controller and arbiter tick on simulated time (:mod:`shared.simclock`),
+so the policy has its 4 action steps of *simulated* time to answer, as on a deployment GPU.
+
 Exit 0 only if every service came up, the bus carried typed messages from each of them, and every
 episode ran to an outcome (success or not: a tiny CPU-trained policy fails some) with chunks from
 the policy server.
@@ -16,6 +20,7 @@ the policy server.
 
 from __future__ import annotations
 
+import os
 import time
 
 from services.launcher import ServiceDied, make_stack
@@ -29,11 +34,33 @@ from shared.bus.node import Node
 DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_000), ("pick_up_object", 10_000))
 
 
+#: the real-time factor of the simulator on machines with fewer than 8 cores (see benchmarks/README.md,
+#: session 9: at 1.0 every chunk missed its deadline on 2 cores)
+SMALL_MACHINE_RTF = 0.25
+
+
+def default_rtf(cpus: int | None = None) -> float:
+    """1.0 (real time) with 8 or more CPU cores, else :data:`SMALL_MACHINE_RTF`."""
+    cpus = cpus if cpus is not None else (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    return 1.0 if cpus >= 8 else SMALL_MACHINE_RTF
+
+
+def clock_env(rtf: float) -> dict[str, str]:
+    """compose.yaml variables for a simulator at ``rtf`` x real time (sim-clocked control below 1)."""
+    if not 0 < rtf <= 1.0:
+        raise ValueError(f"rtf must be in (0, 1], got {rtf}")
+    return {"EGOSTEER_SIM_RTF": f"{rtf:g}", "EGOSTEER_CLOCK": "sim" if rtf < 1.0 else "wall"}
+
+
 def run_demo(duration: float = 3.0, port: int | None = None, say=print,
              episodes: tuple[tuple[str, int], ...] = DEMO_EPISODES, max_episode_s: float = 15.0,
-             rerun: str | None = None) -> int:
-    stack = make_stack(port=port)
+             rerun: str | None = None, rtf: float | None = None) -> int:
+    rtf = default_rtf() if rtf is None else float(rtf)
+    stack = make_stack(port=port, extra_env=clock_env(rtf))
     say(f"[demo] starting {', '.join(stack.services)} on {stack.endpoint}")
+    if rtf < 1.0:
+        say(f"[demo] simulator at {rtf:g}x real time, controller and arbiter on simulated time "
+            f"(fewer than 8 CPU cores here; --rtf 1 for real time)")
     t0 = time.monotonic()
     try:
         stack.start(say)
@@ -100,7 +127,7 @@ def run_episodes(node, stack, episodes, max_episode_s: float, say=print) -> list
             f"{ex.get('chunks', 0)} chunks, {ex.get('idle_ticks', 0)} pauses, {ex.get('late_chunks', 0)} late"
             + (f"; error: {tr.error}" if tr.error else ""))
         trials.append(tr)
-    say(markdown(summarize(trials), title="Instructed episodes (live stack, real time)"))
+    say(markdown(summarize(trials), title="Instructed episodes (live stack, asynchronous inference)"))
     return trials
 
 

@@ -53,9 +53,9 @@ def interpolate(text: str, env: dict[str, str] | None = None) -> str:
     return _VAR.sub(lambda m: env.get(m.group(1)) or (m.group(2) or ""), text)
 
 
-def load_stack(path: Path = COMPOSE_FILE) -> dict[str, ServiceDef]:
-    """Parse compose.yaml into service definitions (in dependency order)."""
-    doc = yaml.safe_load(interpolate(path.read_text()))
+def load_stack(path: Path = COMPOSE_FILE, env: dict[str, str] | None = None) -> dict[str, ServiceDef]:
+    """Parse compose.yaml into service definitions (in dependency order); ``env`` adds variables."""
+    doc = yaml.safe_load(interpolate(path.read_text(), env))
     out: dict[str, ServiceDef] = {}
     for name, svc in (doc.get("services") or {}).items():
         cmd = svc.get("command")
@@ -302,7 +302,7 @@ def select(services: dict[str, ServiceDef], only: list[str] | None, scale: dict[
 def make_stack(only: list[str] | None = None, scale: dict[str, int] | None = None, port: int | None = None,
                log_dir: Path | None = None, robot_id: str = "sim0", compose: Path = COMPOSE_FILE,
                extra_env: dict[str, str] | None = None) -> Stack:
-    services = select(load_stack(compose), only, scale)
+    services = select(load_stack(compose, extra_env), only, scale)
     log_dir = log_dir or REPO_ROOT / "runs" / time.strftime("%Y%m%d-%H%M%S") / "logs"
     return Stack(services=services, port=port or free_port(), log_dir=log_dir, robot_id=robot_id, extra_env=extra_env or {})
 

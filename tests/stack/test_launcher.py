@@ -22,6 +22,27 @@ def test_only_pulls_in_dependencies(repo_root):
         select(services, ["nope"], None)
 
 
+def test_clock_variables_slow_the_simulator_and_put_control_on_simulated_time(monkeypatch):
+    """compose.yaml's ${EGOSTEER_SIM_RTF} / ${EGOSTEER_CLOCK}: real time by default; what the demo
+    sets on a small machine reaches the simulator, the controller and the arbiter."""
+    from services.demo import clock_env, default_rtf
+
+    monkeypatch.delenv("EGOSTEER_SIM_RTF", raising=False)
+    monkeypatch.delenv("EGOSTEER_CLOCK", raising=False)
+
+    def opts(services):
+        return {n: [c for c in services[n].command if c.startswith(("rtf=", "clock="))]
+                for n in ("simulator", "controller", "arbiter")}
+
+    assert opts(load_stack()) == {"simulator": ["rtf=1.0"], "controller": ["clock=wall"], "arbiter": ["clock=wall"]}
+    assert opts(load_stack(env=clock_env(0.25))) == {"simulator": ["rtf=0.25"], "controller": ["clock=sim"],
+                                                     "arbiter": ["clock=sim"]}
+    assert clock_env(1.0)["EGOSTEER_CLOCK"] == "wall"
+    assert default_rtf(2) < 1.0 and default_rtf(16) == 1.0
+    with pytest.raises(ValueError, match="rtf must be in"):
+        clock_env(0.0)
+
+
 def test_up_monitor_once_and_sigterm(repo_root, tmp_path):
     port = free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
