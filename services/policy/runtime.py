@@ -40,14 +40,23 @@ log = logging.getLogger("egosteer.policy")
 
 @dataclass
 class _Frame:
-    t: float  # clock time it arrived (seconds)
+    t: float  # clock time it arrived (seconds): its age
     image: np.ndarray  # (H, W, 3) uint8 at the model's resolution
     K: np.ndarray  # intrinsics of ``image``
     stamp_ns: int  # the publisher's stamp
+    scene_t: float = float("nan")  # the scene's time (sim_time where the publisher gave one, else t)
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.scene_t):
+            self.scene_t = self.t
 
 
 class FrameHistory:
-    """Newest frame plus frames stored at most every ``period_s`` for ``keep_s`` seconds."""
+    """Newest frame plus frames stored at most every ``period_s`` for ``keep_s`` seconds.
+
+    Spacing is on the scene's clock (``scene_t``): with a simulator below real time the 1 FPS
+    history is 1 s of *simulated* time, as in training; a clock that goes backwards is a new episode,
+    and the old scene's frames are dropped."""
 
     def __init__(self, keep_s: float, period_s: float) -> None:
         self.keep_s, self.period_s = keep_s, period_s
@@ -55,10 +64,12 @@ class FrameHistory:
         self.history: deque[_Frame] = deque()
 
     def add(self, f: _Frame) -> None:
+        if self.latest is not None and f.scene_t + 1e-6 < self.latest.scene_t:
+            self.history.clear()
         self.latest = f
-        if not self.history or f.t - self.history[-1].t >= 0.9 * self.period_s:  # tolerate jitter
+        if not self.history or f.scene_t - self.history[-1].scene_t >= 0.9 * self.period_s:  # tolerate jitter
             self.history.append(f)
-        while self.history and f.t - self.history[0].t > self.keep_s + self.period_s:
+        while self.history and f.scene_t - self.history[0].scene_t > self.keep_s + self.period_s:
             self.history.popleft()
 
     def sample(self, offsets_s: list[float]) -> list[_Frame]:
@@ -66,10 +77,10 @@ class FrameHistory:
         clamps history indices at the episode start)."""
         assert self.latest is not None
         pool = list(self.history) + [self.latest]
-        times = np.array([f.t for f in pool])
+        times = np.array([f.scene_t for f in pool])
         out = []
         for off in offsets_s:
-            target = self.latest.t - off
+            target = self.latest.scene_t - off
             out.append(pool[int(np.argmin(np.abs(times - target)))] if off > 0 else self.latest)
         return out
 
@@ -203,8 +214,10 @@ class PolicyRuntime:
         t: float | None = None,
         stamp_ns: int = 0,
         encoding: str = "rgb8",
+        scene_time: float | None = None,
     ) -> bool:
-        """Store one camera frame; False (counted) if it cannot be model input. Cheap: one resize."""
+        """Store one camera frame; False (counted) if it cannot be model input. Cheap: one resize.
+        ``scene_time`` (the simulator's ``sim_time``) spaces the image history where given."""
         if camera not in self.frames:
             self.counts["frames_ignored"] += 1
             return False
@@ -227,6 +240,7 @@ class PolicyRuntime:
             image=small,
             K=scale_intrinsics(K, img.shape[:2], (i.image_height, i.image_width)),
             stamp_ns=int(stamp_ns),
+            scene_t=float("nan") if scene_time is None else float(scene_time),
         )
         with self._lock:
             self.frames[camera].add(f)

@@ -89,7 +89,8 @@ class PolicyService(Service):
             if meta.camera != camera and meta.camera:
                 self.node.rejects.reject(key, "camera_mismatch", f" (meta says {meta.camera!r})")
                 return
-            if not self.runtime.observe_frame(camera, arr, meta.K, stamp_ns=meta.stamp_ns, encoding=meta.encoding):
+            if not self.runtime.observe_frame(camera, arr, meta.K, stamp_ns=meta.stamp_ns, encoding=meta.encoding,
+                                              scene_time=meta.sim_time):
                 self.node.rejects.reject(key, "bad_frame", f" ({meta.encoding} {arr.shape})")
 
         return on_frame

@@ -166,6 +166,16 @@ def test_history_sampling():
     fresh.add(_Frame(t=0.0, image=np.zeros((1, 1, 3), np.uint8), K=K, stamp_ns=1))
     assert [f.stamp_ns for f in fresh.sample([3.0, 0.0])] == [1, 1]  # clamped at the start
 
+    # A simulator at a quarter of real time: frames 0.4 s apart on the wall clock, 0.1 s in the scene.
+    # The history is spaced on the scene's clock (1 s back = 10 frames back, as in training), and a
+    # reset (scene time going back) drops the old scene's frames.
+    slow = FrameHistory(keep_s=1.0, period_s=0.5)
+    for i in range(31):
+        slow.add(_Frame(t=i * 0.4, image=np.zeros((1, 1, 3), np.uint8), K=K, stamp_ns=i, scene_t=i * 0.1))
+    assert [f.stamp_ns for f in slow.sample([1.0, 0.0])] == [20, 30]
+    slow.add(_Frame(t=12.4, image=np.zeros((1, 1, 3), np.uint8), K=K, stamp_ns=99, scene_t=0.0))
+    assert [f.stamp_ns for f in slow.sample([1.0, 0.0])] == [99, 99]
+
     sh = StateHistory(keep_steps=200)
     for s in range(0, 200, 8):
         sh.add(s, np.full(48, float(s)))
