@@ -173,6 +173,9 @@ SIM_RECIPE_V2: dict[str, Any] = {
          "set": {"optim.steps": 3000, "optim.lr": _LR(1e-4), "optim.warmup_steps": 100,
                  "optim.backbone_warmup_steps": 100, "data.norm_stats": "checkpoint", "checkpoint.every": 500}},
     ],
+    # written into the installed config.json: every measurement of these weights sampled chunks
+    # from eps = 0 (benchmarks/README.md, session 7: smoother chunks), so the stack serves them so too
+    "serve_noise_scale": 0.0,
 }
 
 SIM_RECIPE = SIM_RECIPE_V2  # the committed weights; SIM_RECIPE_V1 rebuilds the first ones
@@ -244,7 +247,12 @@ def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, re
         log.append({"stage": st["name"], "steps": cfg.optim.steps, "checkpoint": str(checkpoint)})
     assert checkpoint is not None, "a recipe has at least one stage"
     recipe_json = json.dumps({**r, "demo_shards": [Path(x).name for x in shards], "built": log}, indent=1, default=list)
-    return install_checkpoint(checkpoint, out, extra={"recipe.json": recipe_json})
+    extra = {"recipe.json": recipe_json}
+    if r.get("serve_noise_scale") is not None:
+        cfg_json = json.loads((checkpoint / "config.json").read_text())
+        cfg_json["config"]["flow"]["inference_noise_scale"] = float(r["serve_noise_scale"])
+        extra["config.json"] = json.dumps(cfg_json, indent=1)
+    return install_checkpoint(checkpoint, out, extra=extra)
 
 
 def install_checkpoint(src: Path | str, out: Path | str, extra: dict[str, str] | None = None) -> Path:

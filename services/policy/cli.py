@@ -86,12 +86,18 @@ def ensure(
 
 def _stale_recipe_copy(out: Path, source: Path) -> bool:
     """``out`` was installed from a committed recipe checkpoint (it has ``recipe.json``) and the committed
-    weights have changed since: a checkpoint a user put there by hand (no recipe.json) is never touched."""
+    weights or config (its serving defaults, e.g. the noise scale) have changed since: a checkpoint a
+    user put there by hand (no recipe.json) is never touched."""
     import hashlib
 
     def digest(d: Path) -> str | None:
-        f = d / "model.safetensors"
-        return hashlib.sha256(f.read_bytes()).hexdigest() if f.is_file() else None
+        files = [d / "model.safetensors", d / "config.json"]
+        if not files[0].is_file():
+            return None
+        h = hashlib.sha256()
+        for f in files:
+            h.update(f.read_bytes() if f.is_file() else b"")
+        return h.hexdigest()
 
     if not (out / "recipe.json").is_file() or not (source / "config.json").is_file():
         return False

@@ -20,7 +20,8 @@ def test_the_staged_sim_recipe_builds_an_installable_policy(tmp_path):
                          for st in SIM_RECIPE_V2["stages"]]}
     said = []
     out = build_sim_checkpoint(tmp_path / "model", tmp_path / "work", recipe=recipe, say=said.append, steps_scale=0.001)
-    read_config(out)
+    cfg = read_config(out)
+    assert cfg.flow.inference_noise_scale == 0.0, "served with the noise scale every measurement used"
     built = json.loads((out / "recipe.json").read_text())["built"]
     stages = [b["stage"] for b in built if "steps" in b]
     assert stages == ["posttrain", "continue", "dagger"]
