@@ -128,7 +128,7 @@ def _parse_scale(scale: list[str]) -> dict[str, int]:
 def up(
     only: Annotated[Optional[str], typer.Option(help="comma-separated subset of services (their dependencies come too)")] = None,
     scale: Annotated[list[str], typer.Option(help="replicas, e.g. curation-worker=2")] = [],
-    port: Annotated[Optional[int], typer.Option(help="router port on 127.0.0.1 (default: a free port)")] = None,
+    port: Annotated[Optional[int], typer.Option(help="router port on 127.0.0.1 (default: 7447)")] = None,
     logs: Annotated[Optional[Path], typer.Option(help="log directory")] = None,
     robot_id: Annotated[str, typer.Option("--robot-id")] = "sim0",
 ) -> None:

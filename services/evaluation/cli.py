@@ -28,8 +28,15 @@ def eval_command(
                                                   "(0: switch at the seam; see services/teleop/rtc.py)")] = 0,
     unseen_paraphrases: Annotated[bool, typer.Option(help="instruct every trial with a rewrite of its instruction that no "
                                                           "training template uses (services/evaluation/paraphrase.py)")] = False,
+    live: Annotated[bool, typer.Option(help="run the trials through a running stack (egosteer up, docker compose up) with "
+                                            "asynchronous inference over the bus; its policy server must serve --checkpoint. "
+                                            "Latency, resolution, prefix mode, noise and blending are then the stack's own")] = False,
+    connect: Annotated[Optional[str], typer.Option("--connect", help="with --live: the stack's router endpoint "
+                                                                     "(default: EGOSTEER_ZENOH_CONNECT or tcp/127.0.0.1:7447)")] = None,
+    robot_id: Annotated[Optional[str], typer.Option("--robot-id", help="with --live: the robot's topic namespace")] = None,
 ) -> None:
-    """Evaluate a checkpoint in simulation (in one process, faster than real time).
+    """Evaluate a checkpoint in simulation: in one process, faster than real time, or with ``--live``
+    through the running stack.
 
     Each finished trial is appended to ``OUT/trials.jsonl`` at once (a long evaluation that dies keeps
     what it measured) and, when the output is not a terminal (a log file, a cluster job), printed as
@@ -48,16 +55,30 @@ def eval_command(
     if prefix_mode not in ("rtc", "naive"):
         typer.echo(f"error: --prefix-mode must be rtc or naive, got {prefix_mode!r}", err=True)
         raise typer.Exit(2)
-    cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
-                     video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
-                     noise_scale=noise_scale, max_time_s=max_time_s, blend_steps=blend_steps,
-                     paraphrase=unseen_paraphrase if unseen_paraphrases else None)
     console = Console()
-    try:
-        ev = Evaluator(checkpoint, cfg)
-    except EvalError as e:
-        console.print(f"[red]error:[/] {e}")
-        raise typer.Exit(2)
+    node = None
+    if live:
+        if videos or unseen_paraphrases:
+            typer.echo("error: --videos and --unseen-paraphrases are in-process options (record the live stack with "
+                       "`egosteer monitor --rerun FILE.rrd`)", err=True)
+            raise typer.Exit(2)
+        try:
+            node, ev = _live_evaluator(checkpoint, names, trials, seed0, max_time_s, connect, robot_id)
+        except (EvalError, ValueError, KeyError) as e:
+            console.print(f"[red]error:[/] {e}")
+            raise typer.Exit(2)
+        console.print(f"live: {len(names) * trials} trials through the stack's policy server "
+                      f"({ev.served_model_id})", highlight=False)
+    else:
+        cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
+                         video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
+                         noise_scale=noise_scale, max_time_s=max_time_s, blend_steps=blend_steps,
+                         paraphrase=unseen_paraphrase if unseen_paraphrases else None)
+        try:
+            ev = Evaluator(checkpoint, cfg)
+        except EvalError as e:
+            console.print(f"[red]error:[/] {e}")
+            raise typer.Exit(2)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "trials.jsonl"
     log.write_text("")
@@ -77,10 +98,48 @@ def eval_command(
             if not console.is_terminal:
                 console.print(f"[{done['n']}/{total}] {line} in {tr.wall_s:.1f} s wall", highlight=False)
 
-        results, summary = ev.run(progress=tick)
-    js, md = write(out, results, summary, title=f"Evaluation of {checkpoint}")
-    console.print(markdown(summary, title=f"Evaluation of {checkpoint}"))
+        try:
+            results, summary = ev.run(progress=tick)
+        finally:
+            if node is not None:
+                node.close()
+    title = f"Evaluation of {checkpoint}" + (" (live stack)" if live else "")
+    js, md = write(out, results, summary, title=title)
+    console.print(markdown(summary, title=title))
     console.print(f"wrote {md} and {js}")
+
+
+def _live_evaluator(checkpoint: Path, tasks: list[str], trials: int, seed0: int, max_time_s: float | None,
+                    connect: str | None, robot_id: str | None):
+    """A :class:`~services.evaluation.live.LiveEvaluator` on the stack at ``connect``, after checking
+    that its policy server serves ``checkpoint`` (same config and norm stats: :func:`checkpoint_id`)."""
+    from services.evaluation.evaluate import EvalError, check_tasks
+    from services.evaluation.live import LiveConfig, LiveEvaluator
+    from services.policy.runtime import checkpoint_id
+    from shared.bus.config import BusConfig
+    from shared.bus.node import Node
+
+    check_tasks(tasks)
+    if not (checkpoint / "config.json").is_file():
+        raise EvalError(f"{checkpoint}: not a checkpoint directory (no config.json)")
+    node = Node("eval-live", BusConfig.from_env(connect=connect, robot_id=robot_id))
+    try:
+        try:
+            served = node.rpc(node.topics.rpc("policy"), "status", timeout=10.0).result
+        except (TimeoutError, RuntimeError) as e:
+            raise EvalError(f"no policy server answered on {node.config.connect or 'the bus'} "
+                            f"(robot {node.topics.prefix}): is the stack up? ({e})") from e
+        served_id = str((served or {}).get("details", {}).get("model_id", ""))
+        want = checkpoint_id(checkpoint)
+        if served_id.partition("@")[2] != want.partition("@")[2]:
+            raise EvalError(f"the stack's policy server serves {served_id or 'an unknown checkpoint'}, not {checkpoint} "
+                            f"({want}): start it with --set checkpoint={checkpoint}")
+        ev = LiveEvaluator(node, LiveConfig(tasks=tasks, trials=trials, seed0=seed0, max_time_s=max_time_s))
+        ev.served_model_id = served_id
+        return node, ev
+    except BaseException:
+        node.close()
+        raise
 
 
 def loop_command(
