@@ -219,7 +219,8 @@ def dagger_round_command(
     the attempt stalls, corrects, and hands back; only the intervention segments are written.
 
     Refine on them with ``egosteer train dagger --shards robot=DEMOS --shards dagger=OUT/*.tar
-    --weight dagger=3 --segments dagger=intervention``."""
+    --weight dagger=3 --segments dagger=intervention``; add ``--set data.balance=task`` to keep every
+    task's share equal (segments come mostly from the tasks the policy fails)."""
     import json
     import time
     from dataclasses import asdict
