@@ -34,8 +34,8 @@ from shared.bus.node import Node
 DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_000), ("pick_up_object", 10_000))
 
 
-#: the real-time factor of the simulator on machines with fewer than 8 cores (see benchmarks/README.md,
-#: session 9: at 1.0 every chunk missed its deadline on 2 cores)
+#: the real-time factor of the simulator on machines with fewer than 8 cores (benchmarks/README.md,
+#: session 9: on 2 cores 112 of 123 chunks missed their deadline at 1.0, none of 103 at 0.25)
 SMALL_MACHINE_RTF = 0.25
 
 

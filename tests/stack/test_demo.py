@@ -28,7 +28,9 @@ def test_demo_runs_an_instructed_episode_to_its_outcome(repo_root, tmp_path):
     chunks = int(re.search(r"(\d+) chunks", line).group(1))
     late = int(re.search(r"(\d+) late", line).group(1))
     assert chunks >= 8, line  # the policy server kept answering the arbiter all episode long
-    if (os.cpu_count() or 1) < 8:
+    from services.demo import default_rtf
+
+    if default_rtf() < 1.0:
         # a small machine: the simulator below real time and the control loops on simulated time, so
         # the policy meets its 4-step deadline (at real time on 2 cores every chunk was late)
         assert "controller and arbiter on simulated time" in out
