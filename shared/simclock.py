@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 CLOCKS = ("wall", "sim")
 
@@ -70,6 +71,19 @@ class SimClock:
                     break
                 self._cv.wait(min(left, 0.05))
             return None if self._sim is None else self._sim + self._offset
+
+
+def control_clock(mode: str, sim: "SimClock") -> Callable[[], float]:
+    """The ``now()`` a service's core runs on: monotonic wall time, or ``sim``'s control time (0.0
+    before the first state)."""
+    if parse_clock(mode) == "wall":
+        return time.monotonic
+
+    def now() -> float:
+        t = sim.now()
+        return 0.0 if t is None else t
+
+    return now
 
 
 class SimTicker:

@@ -33,7 +33,7 @@ from services.controller.core import Controller, ControllerConfig
 from shared import schemas
 from shared.realtime import RateLoop, raise_priority
 from shared.service import Service
-from shared.simclock import SimClock, SimTicker, parse_clock
+from shared.simclock import SimClock, SimTicker, control_clock, parse_clock
 
 
 class ControllerService(Service):
@@ -45,6 +45,7 @@ class ControllerService(Service):
         super().__init__(node, **options)
         self.clock = parse_clock(clock)
         self.sim_clock = SimClock()
+        self._now = control_clock(self.clock, self.sim_clock)
         cal = HandEyeCalibration.factory() if not calibration else HandEyeCalibration.from_dict(
             json.loads(open(calibration).read()))
         self.core = Controller(cal, ControllerConfig(target_timeout_s=float(target_timeout_s)))
@@ -75,12 +76,6 @@ class ControllerService(Service):
             if last is not None and msg.sim_time + 1e-6 < last.sim_time:  # the robot was reset
                 self._need_sync = True
         self.sim_clock.update(msg.sim_time)
-
-    def _now(self) -> float:
-        if self.clock == "sim":
-            t = self.sim_clock.now()
-            return 0.0 if t is None else t
-        return time.monotonic()
 
     def _on_target(self, msg: schemas.WristTarget | schemas.HandTarget) -> None:
         with self._lock:

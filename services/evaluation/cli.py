@@ -63,12 +63,12 @@ def eval_command(
                        "`egosteer monitor --rerun FILE.rrd`)", err=True)
             raise typer.Exit(2)
         try:
-            node, ev = _live_evaluator(checkpoint, names, trials, seed0, max_time_s, connect, robot_id)
+            node, ev, served_id = _live_evaluator(checkpoint, names, trials, seed0, max_time_s, connect, robot_id)
         except (EvalError, ValueError, KeyError) as e:
             console.print(f"[red]error:[/] {e}")
             raise typer.Exit(2)
         console.print(f"live: {len(names) * trials} trials through the stack's policy server "
-                      f"({ev.served_model_id})", highlight=False)
+                      f"({served_id})", highlight=False)
     else:
         cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                          video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
@@ -111,8 +111,9 @@ def eval_command(
 
 def _live_evaluator(checkpoint: Path, tasks: list[str], trials: int, seed0: int, max_time_s: float | None,
                     connect: str | None, robot_id: str | None):
-    """A :class:`~services.evaluation.live.LiveEvaluator` on the stack at ``connect``, after checking
-    that its policy server serves ``checkpoint`` (same config and norm stats: :func:`checkpoint_id`)."""
+    """(node, :class:`~services.evaluation.live.LiveEvaluator`, served model id) for the stack at
+    ``connect``, after checking that its policy server serves ``checkpoint`` (same config and norm
+    stats: :func:`checkpoint_id`)."""
     from services.evaluation.evaluate import EvalError, check_tasks
     from services.evaluation.live import LiveConfig, LiveEvaluator
     from services.policy.runtime import checkpoint_id
@@ -135,8 +136,7 @@ def _live_evaluator(checkpoint: Path, tasks: list[str], trials: int, seed0: int,
             raise EvalError(f"the stack's policy server serves {served_id or 'an unknown checkpoint'}, not {checkpoint} "
                             f"({want}): start it with --set checkpoint={checkpoint}")
         ev = LiveEvaluator(node, LiveConfig(tasks=tasks, trials=trials, seed0=seed0, max_time_s=max_time_s))
-        ev.served_model_id = served_id
-        return node, ev
+        return node, ev, served_id
     except BaseException:
         node.close()
         raise

@@ -33,7 +33,7 @@ from shared import robot, schemas
 from shared.geometry import transform_to_pose
 from shared.layout import change_frame, state_vector
 from shared.service import Service
-from shared.simclock import SimClock, SimTicker, parse_clock
+from shared.simclock import SimClock, SimTicker, control_clock, parse_clock
 
 SIDES = ("left", "right")
 
@@ -74,6 +74,7 @@ class ArbiterService(Service):
         super().__init__(node, **options)
         self.clock = parse_clock(clock)
         self.sim_clock = SimClock()
+        self._now = control_clock(self.clock, self.sim_clock)
         self.cal = HandEyeCalibration.factory()
         # blend_steps: chunk-seam cross-fade of the RTC executor (services/teleop/rtc.py)
         self.core = Arbiter(ArbiterConfig(schedule=RtcSchedule(blend=int(blend_steps))), policy=None)
@@ -104,13 +105,6 @@ class ArbiterService(Service):
         self.node.subscribe(t.joint_command, schemas.JointCommand, self._on_command)
         if self.want_policy:
             self.core.policy = BusPolicy(self.node)
-
-    def _now(self) -> float:
-        """Seconds on the control clock: monotonic wall time, or the simulator's time (``clock=sim``)."""
-        if self.clock == "sim":
-            t = self.sim_clock.now()
-            return 0.0 if t is None else t
-        return time.monotonic()
 
     def _on_operator(self, msg: Any) -> None:
         with self._lock:
@@ -164,7 +158,7 @@ class ArbiterService(Service):
                     out = self.core.tick(now, view)
             if out is not None:
                 self._publish(out, now)
-                if out.mode_changed or abs(now - last_mode_pub) > 0.5:
+                if out.mode_changed or now - last_mode_pub > 0.5:
                     self.pub_mode.put(schemas.ControlMode(mode=out.mode.value, step=out.action_step))
                     last_mode_pub = now
                 for kind, step in out.events:

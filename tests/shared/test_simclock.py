@@ -68,3 +68,14 @@ def test_clock_option():
     assert parse_clock(None) == "wall" and parse_clock("SIM") == "sim"
     with pytest.raises(ValueError, match="clock must be one of"):
         parse_clock("gps")
+
+
+def test_control_clock_is_the_wall_or_the_simulator():
+    from shared.simclock import control_clock
+
+    sim = SimClock()
+    assert control_clock("wall", sim) is time.monotonic
+    now = control_clock("sim", sim)
+    assert now() == 0.0  # before the first state
+    sim.update(1.25)
+    assert now() == 1.25
