@@ -80,6 +80,10 @@ def eval_command(
             console.print(f"[red]error:[/] {e}")
             raise typer.Exit(2)
     out.mkdir(parents=True, exist_ok=True)
+    _write_run(out, checkpoint, live=live, tasks=names, trials=trials, seed0=seed0, max_time_s=max_time_s,
+               **({"served_id": served_id} if live else
+                  {"latency_steps": latency_steps, "image_size": [width, height], "prefix_mode": prefix_mode,
+                   "noise_scale": noise_scale, "blend_steps": blend_steps, "unseen_paraphrases": unseen_paraphrases}))
     log = out / "trials.jsonl"
     log.write_text("")
     total = len(names) * trials
@@ -105,6 +109,69 @@ def eval_command(
                 node.close()
     title = f"Evaluation of {checkpoint}" + (" (live stack)" if live else "")
     js, md = write(out, results, summary, title=title)
+    console.print(markdown(summary, title=title))
+    console.print(f"wrote {md} and {js}")
+
+
+def _write_run(out: Path, checkpoint: Path, **settings) -> None:
+    """``OUT/run.json``: what this evaluation ran, so that ``egosteer eval-merge`` can refuse shards
+    that are not slices of one evaluation (other weights, delay, resolution, noise or blending)."""
+    import json
+
+    from services.evaluation.report import RUN_FILE
+    from services.policy.runtime import checkpoint_id, weights_digest
+
+    run = {"checkpoint": str(checkpoint), "checkpoint_id": checkpoint_id(checkpoint).partition("@")[2],
+           "weights_sha256": weights_digest(checkpoint), **settings}
+    (out / RUN_FILE).write_text(json.dumps(run, indent=1, default=str) + "\n")
+
+
+def eval_merge_command(
+    shards: Annotated[list[Path], typer.Argument(help="`egosteer eval --out` directories, each a slice of the "
+                                                      "tasks or seeds of one evaluation")],
+    out: Annotated[Path, typer.Option(help="where the merged results.md, results.json and trials.jsonl go")] = Path("runs/eval"),
+) -> None:
+    """Merge the shards of one evaluation run in several processes or on several machines (split by
+    ``--tasks`` or ``--seed0``) into one results table, as if one process had run every trial.
+
+    Refused (exit 2) when the shards ran other weights or settings (their ``run.json``), or when two
+    shards hold the same trial with different outcomes; shards that died part way count the trials
+    they finished."""
+    import json
+    from dataclasses import asdict
+
+    from rich.console import Console
+
+    from services.evaluation.report import MergeError, markdown, merge_shards, read_shard, summarize, write
+
+    console = Console(soft_wrap=True)  # messages and the table stay one line each in logs
+    try:
+        loaded = [(d, *read_shard(d)) for d in shards]
+        trials, warnings = merge_shards(loaded)
+    except MergeError as e:
+        console.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    per_task = {}
+    for t in trials:
+        per_task[t.task] = per_task.get(t.task, 0) + 1
+    if len(set(per_task.values())) > 1:
+        warnings.append("tasks have unequal trial counts (a shard died part way?): "
+                        + ", ".join(f"{k} {v}" for k, v in sorted(per_task.items())))
+    for w in warnings:
+        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if not trials:
+        console.print("[red]error:[/] the shards hold no trials")
+        raise typer.Exit(2)
+    runs = [r for _, _, r in loaded if r is not None]
+    ckpts = sorted({r.get("checkpoint", "?") for r in runs})
+    title = f"Evaluation of {', '.join(ckpts) if ckpts else 'unknown checkpoint'} ({len(shards)} shards merged)"
+    summary = summarize(trials)
+    js, md = write(out, trials, summary, title=title)
+    (out / "trials.jsonl").write_text("".join(json.dumps(asdict(t), default=str) + "\n" for t in trials))
+    if runs:
+        merged_run = {**runs[0], "tasks": sorted({t.task for t in trials}), "trials": None, "seed0": None,
+                      "shards": [str(d) for d in shards]}
+        (out / "run.json").write_text(json.dumps(merged_run, indent=1, default=str) + "\n")
     console.print(markdown(summary, title=title))
     console.print(f"wrote {md} and {js}")
 

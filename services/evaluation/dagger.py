@@ -110,7 +110,7 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
             pt = summary.per_task.setdefault(task, {"attempts": 0, "successes": 0, "interventions": 0, "segments": 0})
             for seed in range(seed0, seed0 + episodes):
                 rec = EpisodeRecorder(cameras=cameras, depth=False, keep_failures=True)
-                driver.reset()
+                driver.reset(seed=seed)
                 res = stack.run_episode(task, seed, driver="policy", plan=plan, recorder=rec)
                 summary.attempts += 1
                 pt["attempts"] += 1

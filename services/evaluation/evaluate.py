@@ -224,7 +224,7 @@ class Evaluator:
             self._instruction = instr
             # None: the stack hands the policy the task's own instruction at reset; else an override
             self.driver.instruction = instr if kind != "template" else None
-            self.driver.reset()
+            self.driver.reset(seed=seed)  # the trial's noise from its own seed, whatever ran before
             if cfg.video_dir is not None:
                 orig = self.driver.observe
 

@@ -49,6 +49,7 @@ def summarize(trials: list[Trial]) -> dict[str, Any]:
             "avg_progress": _mean([t.progress for t in ts]),
             "time_to_success_s": _mean([t.time_to_success_s for t in succ if t.time_to_success_s is not None]),
             "right_object_rate": _mean([float(x) for x in steer]) if steer else None,
+            "right_object_scored": len(steer),  # successes whose scene had a look-alike
             "errors": sum(t.reason == "error" for t in ts),
         }
 
@@ -92,18 +93,26 @@ def _num(x: float | None, fmt: str = "{:.1f}") -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
 
 
+def _steer(r: dict[str, Any]) -> str:
+    """Right-object rate with its count: a rate over 2 scored successes says less than one over 20."""
+    n = r.get("right_object_scored")
+    if r["right_object_rate"] is None or not n:
+        return _pct(r["right_object_rate"])
+    return f"{_pct(r['right_object_rate'])} ({round(r['right_object_rate'] * n)}/{n})"
+
+
 def markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
     lines = [f"### {title}", "", "| task | category | success | avg progress | time to success (s) | right object | errors |",
              "|---|---|---|---|---|---|---|"]
     for name, r in summary["tasks"].items():
         lines.append(f"| `{name}` | {r['category']} | {r['successes']}/{r['trials']} ({_pct(r['success_rate'])}) | "
-                     f"{_pct(r['avg_progress'])} | {_num(r['time_to_success_s'])} | {_pct(r['right_object_rate'])} | {r['errors']} |")
+                     f"{_pct(r['avg_progress'])} | {_num(r['time_to_success_s'])} | {_steer(r)} | {r['errors']} |")
     lines += ["", "| category | success | avg progress |", "|---|---|---|"]
     for c, r in summary["categories"].items():
         lines.append(f"| {c} | {_pct(r['success_rate'])} ({r['successes']}/{r['trials']}) | {_pct(r['avg_progress'])} |")
     o = summary["overall"]
     lines += ["", f"Average task success: **{_pct(summary['average_task_success'])}**; overall {o['successes']}/{o['trials']}; "
-              f"right object when successful: {_pct(o['right_object_rate'])}."]
+              f"right object when successful: {_steer(o)}."]
     ex = summary.get("execution")
     if ex:
         lines.append(f"Execution: {ex['pauses']} pauses in {ex['policy_steps']} policy steps; wrist jerk at chunk seams "
@@ -122,3 +131,75 @@ def write(out_dir: Path, trials: list[Trial], summary: dict[str, Any], title: st
     js.write_text(json.dumps({"summary": summary, "trials": [asdict(t) for t in trials]}, indent=1, default=str))
     md.write_text(markdown(summary, title))
     return js, md
+
+
+# ---- shards of one evaluation (several processes or machines, each a slice of the tasks or seeds) ----
+
+RUN_FILE = "run.json"
+SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint")  # what may differ between shards of one evaluation
+
+
+class MergeError(ValueError):
+    """Shards that are not slices of one evaluation (other settings or weights, or one trial with two outcomes)."""
+
+
+def read_shard(directory: Path) -> tuple[list[Trial], dict[str, Any] | None]:
+    """The trials of an ``egosteer eval --out`` directory and its run settings (``None`` for a directory
+    written before ``run.json`` existed). Reads ``trials.jsonl``, so an evaluation that died counts what it finished."""
+    log = Path(directory) / "trials.jsonl"
+    if not log.is_file():
+        raise MergeError(f"{directory}: no trials.jsonl (not an `egosteer eval --out` directory)")
+    names = set(Trial.__dataclass_fields__)
+    trials = []
+    lines = log.read_text().splitlines()
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            # the last line of an evaluation killed mid-write; anything earlier is damage worth stopping for
+            if i == len(lines):
+                break
+            raise MergeError(f"{log}:{i}: not a JSON trial record")
+        trials.append(Trial(**{k: v for k, v in rec.items() if k in names}))
+    run_path = Path(directory) / RUN_FILE
+    return trials, (json.loads(run_path.read_text()) if run_path.is_file() else None)
+
+
+def _outcome(t: Trial) -> tuple:
+    return (t.success, t.reason, round(t.progress, 6), t.right_object)
+
+
+def merge_shards(shards: list[tuple[Path, list[Trial], dict[str, Any] | None]]) -> tuple[list[Trial], list[str]]:
+    """One trial list from several shards, and warnings. Refuses shards run with other settings or
+    weights, and a trial (task, seed, instruction kind) that two shards ran with different outcomes;
+    a trial both ran alike is counted once."""
+    warnings = []
+    runs = [(d, r) for d, _, r in shards if r is not None]
+    for d, _, r in shards:
+        if r is None:
+            warnings.append(f"{d}: no {RUN_FILE}; its settings and weights were not checked")
+    if runs:
+        ref_dir, ref = runs[0]
+        for d, r in runs[1:]:
+            diff = sorted(k for k in set(ref) | set(r) if k not in SHARD_FREE_KEYS and ref.get(k) != r.get(k))
+            if diff:
+                raise MergeError(f"{d} was not run like {ref_dir}: "
+                                 + "; ".join(f"{k} {r.get(k)!r} vs {ref.get(k)!r}" for k in diff))
+    seen: dict[tuple, tuple[Path, Trial]] = {}
+    out: list[Trial] = []
+    for d, trials, _ in shards:
+        for t in trials:
+            key = (t.task, t.seed, t.instruction_kind)
+            if key in seen:
+                d0, t0 = seen[key]
+                if _outcome(t0) != _outcome(t):
+                    raise MergeError(f"{t.task} seed {t.seed} ({t.instruction_kind}) is in {d0} ({t0.reason}, "
+                                     f"progress {t0.progress:.3f}) and in {d} ({t.reason}, progress {t.progress:.3f})")
+                warnings.append(f"{t.task} seed {t.seed}: in {d0} and {d}, counted once")
+                continue
+            seen[key] = (d, t)
+            out.append(t)
+    out.sort(key=lambda t: (t.task, t.instruction_kind, t.seed))  # one order whatever order the shards came in
+    return out, warnings

@@ -138,6 +138,19 @@ def checkpoint_id(directory: str | Path) -> str:
     return f"{d.name}@{h.hexdigest()[:10]}"
 
 
+def weights_digest(directory: str | Path) -> str | None:
+    """sha256 of a checkpoint's weights (``model.safetensors``, streamed: a 2B model's 4 GB hash in
+    seconds), or ``None`` where there are none. :func:`checkpoint_id` covers config and stats, not weights."""
+    p = Path(directory) / "model.safetensors"
+    if not p.is_file():
+        return None
+    h = hashlib.sha256()
+    with p.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 PREFIX_MODES = ("rtc", "naive")
 
 
@@ -259,8 +272,12 @@ class PolicyRuntime:
         with self._lock:
             self.instruction = text.strip()
 
-    def reset(self) -> None:
-        """Forget frames, states and the instruction (a new episode or a new robot session)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Forget frames, states and the instruction (a new episode or a new robot session). With
+        ``seed``, restart the initial-noise stream too, so that an episode's chunks depend on its seed
+        and not on the episodes sampled before it (an evaluation split across processes counts alike)."""
+        if seed is not None:
+            self._gen.manual_seed(int(seed))
         with self._lock:
             for c in self.frames:
                 self.frames[c] = FrameHistory(self.frames[c].keep_s, self.frames[c].period_s)

@@ -110,6 +110,6 @@ class RuntimePolicy(_Delayed):
         except RequestError as e:
             self.counts[f"refused_{e.cause}"] += 1
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         super().reset()
-        self.runtime.reset()
+        self.runtime.reset(seed)

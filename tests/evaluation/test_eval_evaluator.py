@@ -1,7 +1,6 @@
 """The evaluator: reproducible counts on a fixed policy, clear refusals, crashed trials recorded."""
 
 import json
-from pathlib import Path
 
 import pytest
 
@@ -9,18 +8,6 @@ from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator, check
 from services.evaluation.report import markdown, summarize, write
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def fixed_checkpoint(tmp_path_factory) -> Path:
-    """A fixed (freshly initialised, seeded) tiny policy: the evaluator must count it identically twice."""
-    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
-
-    cfg = get_config("egosteer-tiny")
-    cfg.flow.train_max_delay = 5
-    out = tmp_path_factory.mktemp("ck") / "fixed"
-    save_checkpoint(out, build_model(cfg, seed=0), default_transform(cfg), metadata={"step": 0})
-    return out
 
 
 def test_counts_are_reproducible(fixed_checkpoint):
