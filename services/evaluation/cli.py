@@ -151,12 +151,6 @@ def eval_merge_command(
     except MergeError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)
-    per_task = {}
-    for t in trials:
-        per_task[t.task] = per_task.get(t.task, 0) + 1
-    if len(set(per_task.values())) > 1:
-        warnings.append("tasks have unequal trial counts (a shard died part way?): "
-                        + ", ".join(f"{k} {v}" for k, v in sorted(per_task.items())))
     for w in warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
     if not trials:

@@ -136,7 +136,7 @@ def write(out_dir: Path, trials: list[Trial], summary: dict[str, Any], title: st
 # ---- shards of one evaluation (several processes or machines, each a slice of the tasks or seeds) ----
 
 RUN_FILE = "run.json"
-SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint")  # what may differ between shards of one evaluation
+SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint", "shards")  # what may differ between shards of one evaluation
 
 
 class MergeError(ValueError):
@@ -189,6 +189,7 @@ def merge_shards(shards: list[tuple[Path, list[Trial], dict[str, Any] | None]]) 
                                  + "; ".join(f"{k} {r.get(k)!r} vs {ref.get(k)!r}" for k in diff))
     seen: dict[tuple, tuple[Path, Trial]] = {}
     out: list[Trial] = []
+    twice: list[str] = []
     for d, trials, _ in shards:
         for t in trials:
             key = (t.task, t.seed, t.instruction_kind)
@@ -197,9 +198,18 @@ def merge_shards(shards: list[tuple[Path, list[Trial], dict[str, Any] | None]]) 
                 if _outcome(t0) != _outcome(t):
                     raise MergeError(f"{t.task} seed {t.seed} ({t.instruction_kind}) is in {d0} ({t0.reason}, "
                                      f"progress {t0.progress:.3f}) and in {d} ({t.reason}, progress {t.progress:.3f})")
-                warnings.append(f"{t.task} seed {t.seed}: in {d0} and {d}, counted once")
+                twice.append(f"{t.task} seed {t.seed}")
                 continue
             seen[key] = (d, t)
             out.append(t)
+    if twice:
+        warnings.append(f"{len(twice)} trials in more than one shard with the same outcome, counted once: "
+                        + ", ".join(twice[:5]) + (" ..." if len(twice) > 5 else ""))
+    per_task: dict[str, int] = defaultdict(int)
+    for t in out:
+        per_task[t.task] += 1
+    if len(set(per_task.values())) > 1:
+        warnings.append("tasks have unequal trial counts (a shard died part way?): "
+                        + ", ".join(f"{k} {v}" for k, v in sorted(per_task.items())))
     out.sort(key=lambda t: (t.task, t.instruction_kind, t.seed))  # one order whatever order the shards came in
     return out, warnings

@@ -55,8 +55,9 @@ def test_merged_shards_equal_one_process(shards, tmp_path):
             {k: v for k, v in w.items() if k != "category"}, nan_ok=True)
     assert merged["execution"] == pytest.approx(whole["execution"])
     # the merged directory is itself a shard (trials.jsonl + run.json)
-    r = _run(["eval-merge", str(tmp_path / "m"), "--out", str(tmp_path / "m2")])
+    r = _run(["eval-merge", str(tmp_path / "m"), str(shards / "b"), "--out", str(tmp_path / "m2")])
     assert r.exit_code == 0, r.output
+    assert "1 trials in more than one shard" in r.output
     assert sorted(_trials(tmp_path / "m2")) == sorted(_trials(shards / "whole"))
 
 
