@@ -41,15 +41,12 @@ def eval_command(
     Each finished trial is appended to ``OUT/trials.jsonl`` at once (a long evaluation that dies keeps
     what it measured) and, when the output is not a terminal (a log file, a cluster job), printed as
     one line, where an interactive run shows a progress bar."""
-    import json
-    from dataclasses import asdict
-
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator
     from services.evaluation.paraphrase import unseen_paraphrase
-    from services.evaluation.report import markdown, write
+    from services.evaluation.report import markdown, trial_line, write
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
     if prefix_mode not in ("rtc", "naive"):
@@ -96,7 +93,7 @@ def eval_command(
             done["n"] += 1
             done["ok"] += tr.success
             with log.open("a") as f:
-                f.write(json.dumps(asdict(tr), default=str) + "\n")
+                f.write(trial_line(tr))
             line = f"{tr.task} seed {tr.seed}: {tr.reason} ({done['ok']} ok)"
             bar.update(job, advance=1, description=line)
             if not console.is_terminal:
@@ -116,14 +113,11 @@ def eval_command(
 def _write_run(out: Path, checkpoint: Path, **settings) -> None:
     """``OUT/run.json``: what this evaluation ran, so that ``egosteer eval-merge`` can refuse shards
     that are not slices of one evaluation (other weights, delay, resolution, noise or blending)."""
-    import json
-
-    from services.evaluation.report import RUN_FILE
+    from services.evaluation.report import write_run
     from services.policy.runtime import checkpoint_id, weights_digest
 
-    run = {"checkpoint": str(checkpoint), "checkpoint_id": checkpoint_id(checkpoint).partition("@")[2],
-           "weights_sha256": weights_digest(checkpoint), **settings}
-    (out / RUN_FILE).write_text(json.dumps(run, indent=1, default=str) + "\n")
+    write_run(out, {"checkpoint": str(checkpoint), "checkpoint_id": checkpoint_id(checkpoint).partition("@")[2],
+                    "weights_sha256": weights_digest(checkpoint), **settings})
 
 
 def eval_merge_command(
@@ -137,12 +131,10 @@ def eval_merge_command(
     Refused (exit 2) when the shards ran other weights or settings (their ``run.json``), or when two
     shards hold the same trial with different outcomes; shards that died part way count the trials
     they finished."""
-    import json
-    from dataclasses import asdict
-
     from rich.console import Console
 
-    from services.evaluation.report import MergeError, markdown, merge_shards, read_shard, summarize, write
+    from services.evaluation.report import (MergeError, markdown, merge_shards, read_shard, summarize, trial_line,
+                                            write, write_run)
 
     console = Console(soft_wrap=True)  # messages and the table stay one line each in logs
     try:
@@ -161,11 +153,10 @@ def eval_merge_command(
     title = f"Evaluation of {', '.join(ckpts) if ckpts else 'unknown checkpoint'} ({len(shards)} shards merged)"
     summary = summarize(trials)
     js, md = write(out, trials, summary, title=title)
-    (out / "trials.jsonl").write_text("".join(json.dumps(asdict(t), default=str) + "\n" for t in trials))
+    (out / "trials.jsonl").write_text("".join(trial_line(t) for t in trials))
     if runs:
-        merged_run = {**runs[0], "tasks": sorted({t.task for t in trials}), "trials": None, "seed0": None,
-                      "shards": [str(d) for d in shards]}
-        (out / "run.json").write_text(json.dumps(merged_run, indent=1, default=str) + "\n")
+        write_run(out, {**runs[0], "tasks": sorted({t.task for t in trials}), "trials": None, "seed0": None,
+                        "shards": [str(d) for d in shards]})
     console.print(markdown(summary, title=title))
     console.print(f"wrote {md} and {js}")
 

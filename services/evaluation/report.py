@@ -143,6 +143,18 @@ class MergeError(ValueError):
     """Shards that are not slices of one evaluation (other settings or weights, or one trial with two outcomes)."""
 
 
+def trial_line(t: Trial) -> str:
+    """One ``trials.jsonl`` line: what ``egosteer eval`` appends as each trial ends and what :func:`read_shard` reads."""
+    return json.dumps(asdict(t), default=str) + "\n"
+
+
+def write_run(out_dir: Path, run: dict[str, Any]) -> Path:
+    """``OUT/run.json``: the settings and weights of an evaluation (or of merged shards)."""
+    p = Path(out_dir) / RUN_FILE
+    p.write_text(json.dumps(run, indent=1, default=str) + "\n")
+    return p
+
+
 def read_shard(directory: Path) -> tuple[list[Trial], dict[str, Any] | None]:
     """The trials of an ``egosteer eval --out`` directory and its run settings (``None`` for a directory
     written before ``run.json`` existed). Reads ``trials.jsonl``, so an evaluation that died counts what it finished."""
