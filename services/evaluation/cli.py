@@ -161,6 +161,43 @@ def eval_merge_command(
     console.print(f"wrote {md} and {js}")
 
 
+def eval_pointing_command(
+    checkpoint: Annotated[Path, typer.Option(help="checkpoint directory")],
+    data: Annotated[Path, typer.Option(help="a held-out `egosteer sim grounding` export (seeds the training export "
+                                            "never used)")],
+    limit: Annotated[Optional[int], typer.Option(help="score at most this many records")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="write the summary JSON here")] = None,
+) -> None:
+    """Does the backbone point at what the instruction names? Greedy answers to each record's first question,
+    scored in [0, 1000] image units against a constant point per task (it knows the task, not the scene)."""
+    import json
+
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from services.evaluation.pointing import evaluate_pointing
+
+    console = Console(soft_wrap=True)
+    try:
+        with Progress(transient=True, console=console) as bar:
+            job = bar.add_task("records", total=limit)
+            res = evaluate_pointing(checkpoint, data, limit, progress=lambda _r: bar.advance(job, 1))
+    except (ValueError, FileNotFoundError) as e:
+        console.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    r = res["hit_radius"]
+    console.print(f"| task | records | parsed | mean error | hits (<= {r:.0f}) | constant point: error, hits |")
+    console.print("|---|---|---|---|---|---|")
+    for name, b in [*res["per_task"].items(), ("all", res["all"])]:
+        err = f"{b['mean_error']:.0f}" if b["mean_error"] is not None else "-"
+        console.print(f"| {name} | {b['n']} | {b['parsed']} | {err} | {b['hits']} | "
+                      f"{b['baseline_mean_error']:.0f}, {b['baseline_hits']} |")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=1))
+        console.print(f"wrote {out}")
+
+
 def _live_evaluator(checkpoint: Path, tasks: list[str], trials: int, seed0: int, max_time_s: float | None,
                     connect: str | None, robot_id: str | None):
     """(node, :class:`~services.evaluation.live.LiveEvaluator`, served model id) for the stack at

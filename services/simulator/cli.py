@@ -66,3 +66,34 @@ def docs(path: Annotated[Optional[Path], typer.Argument(help="output (default se
     from services.simulator.docs import TASKS_MD, write_tasks_md
 
     typer.echo(f"wrote {write_tasks_md(path or TASKS_MD)}")
+
+
+@app.command()
+def grounding(
+    out: Annotated[Path, typer.Option(help="output directory (data.jsonl, images/, manifest.json)")],
+    tasks: Annotated[str, typer.Option(help="comma-separated task names")],
+    scenes: Annotated[int, typer.Option(help="seeded scenes per task")] = 500,
+    seed0: Annotated[int, typer.Option(help="first scene seed (kept clear of the evaluation seeds 10000-10999)")] = 200_000,
+    width: int = 128,
+    height: int = 96,
+) -> None:
+    """Export pointing conversations from seeded scenes for VLM co-training (``vlm.path`` in a recipe).
+
+    Each record is one camera's render with the task instruction and the [0, 1000] image point of what it
+    names, a receptacle if any, one other object by colour and noun, and which hand.
+    """
+    from rich.progress import Progress
+
+    from services.simulator.grounding import write_grounding
+
+    names = [t for t in tasks.split(",") if t]
+    try:
+        with Progress(transient=True) as bar:
+            job = bar.add_task("scenes", total=scenes)
+            counts = write_grounding(out, names, scenes, seed0, image_size=(width, height),
+                                     progress=lambda n: bar.advance(job, n),
+                                     forbidden_seeds=[range(10_000, 11_000)])
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"{out}: {counts['records']} records, {counts['turns']} turns; per task {counts['per_task']}")

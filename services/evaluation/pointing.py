@@ -1,0 +1,119 @@
+"""Does the backbone ground an instruction in the image? Greedy pointing on held-out scenes.
+
+Reads a grounding export (``egosteer sim grounding``, seeds the training export never used), asks the
+checkpoint's backbone each record's first question (the task instruction, "Point to where the hand should
+act."), decodes its answer greedily and scores the point against the truth, in Qwen3-VL's [0, 1000]
+units. The baseline is one constant point per task, the mean of its true points: a backbone that points no
+better than that has not learned where the instruction's object is.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+POINT_RE = re.compile(r"\(\s*(\d+)\s*,\s*(\d+)\s*\)")
+#: A point "hits" when it is this close to the truth (5 % of the image side on the [0, 1000] scale: ~6 px at 128x96).
+HIT_RADIUS = 50.0
+
+
+def parse_point(text: str) -> tuple[int, int] | None:
+    m = POINT_RE.search(text)
+    return (int(m[1]), int(m[2])) if m else None
+
+
+class Pointer:
+    """Greedy decoding of one answer from a checkpoint's backbone (no KV cache: answers are ~8 tokens)."""
+
+    def __init__(self, checkpoint: Path | str, max_new_tokens: int = 12) -> None:
+        import torch
+
+        from services.policy.model.checkpoint import load_checkpoint
+        from services.policy.model.tokenizer import special_token_ids
+        from services.trainer.vlm import VLMEncoder
+
+        torch.set_num_threads(1)
+        ck = load_checkpoint(checkpoint)
+        self.model, self.config = ck.model, ck.config
+        self.tok = ck.transform.tokenizer
+        self.encoder = VLMEncoder(ck.config, self.tok, max_tokens=4096)
+        self.end = special_token_ids(self.tok)["<|im_end|>"]
+        self.max_new = max_new_tokens
+
+    def answer(self, root: Path | str, image: str, question: str) -> str:
+        import torch
+
+        from services.trainer.vlm import collate_vlm
+
+        item = self.encoder.encode(str(root), {"images": [image], "texts": [{"user": question, "assistant": ""}]})
+        first = int(np.argmax(item["labels"] != -100))  # the empty answer's <|im_end|>: the prompt ends here
+        ids = list(item["input_ids"][:first])
+        out: list[int] = []
+        bb = self.model.backbone
+        with torch.no_grad():
+            for _ in range(self.max_new):
+                x = dict(item, input_ids=np.asarray(ids + out, np.int64),
+                         labels=np.full(len(ids) + len(out), -100, np.int64),
+                         mm_token_type_ids=(np.asarray(ids + out) == self.config.backbone.image_token_id).astype(np.int64))
+                b = collate_vlm([x], pad_id=0)
+                h = bb.qwen(input_ids=b["input_ids"], attention_mask=b["attention_mask"], pixel_values=b["pixel_values"],
+                            image_grid_thw=b["image_grid_thw"], mm_token_type_ids=b["mm_token_type_ids"],
+                            use_cache=False).last_hidden_state
+                bb.qwen.rope_deltas = None
+                nxt = int(bb.vlm_logits(h[:, -1]).argmax(-1))
+                if nxt == self.end:
+                    break
+                out.append(nxt)
+        return self.tok.decode(out)
+
+
+def evaluate_pointing(checkpoint: Path | str, data_dir: Path | str, limit: int | None = None,
+                      progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Score the first question of each record (at most ``limit``); per task and overall."""
+    root = Path(data_dir)
+    rows = [json.loads(line) for line in (root / "data.jsonl").read_text().splitlines() if line.strip()]
+    rows = rows[:limit] if limit else rows
+    if not rows:
+        raise ValueError(f"{root}/data.jsonl has no records")
+    pointer = Pointer(checkpoint)
+    results = []
+    for r in rows:
+        q, truth_text = r["texts"][0]["user"], r["texts"][0]["assistant"]
+        truth = parse_point(truth_text)
+        if truth is None:
+            continue
+        ans = pointer.answer(root, r["images"][0], q)
+        res = {"task": r.get("meta", {}).get("task", "?"), "truth": truth, "answer": ans, "point": parse_point(ans)}
+        results.append(res)
+        if progress is not None:
+            progress(res)
+    return summarize(results)
+
+
+def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Parse rate, mean / median error, hits within :data:`HIT_RADIUS`, and the constant-point baseline.
+
+    The baseline points every record at its task's mean true point: it knows the task, not the scene.
+    """
+    by_task: dict[str, list[dict[str, Any]]] = {}
+    for r in results:
+        by_task.setdefault(r["task"], []).append(r)
+    task_mean = {t: np.array([r["truth"] for r in rs], float).mean(0) for t, rs in by_task.items()}
+
+    def block(rs: list[dict[str, Any]]) -> dict[str, Any]:
+        parsed = [r for r in rs if r["point"] is not None]
+        err = np.array([np.hypot(*(np.array(r["point"], float) - r["truth"])) for r in parsed])
+        base = np.array([np.hypot(*(np.array(r["truth"], float) - task_mean[r["task"]])) for r in rs])
+        return {"n": len(rs), "parsed": len(parsed),
+                "mean_error": float(err.mean()) if len(err) else None,
+                "median_error": float(np.median(err)) if len(err) else None,
+                "hits": int((err <= HIT_RADIUS).sum()),
+                "baseline_mean_error": float(base.mean()), "baseline_hits": int((base <= HIT_RADIUS).sum())}
+
+    return {"all": block(results), "per_task": {t: block(rs) for t, rs in sorted(by_task.items())},
+            "hit_radius": HIT_RADIUS}

@@ -1,0 +1,174 @@
+"""Spatial-grounding conversations from simulated scenes: the paper's pointing co-training, offline.
+
+The paper co-trains EgoSteer on pointing and referring data (RoboPoint, RefSpatial; appendix C.1) so the
+backbone keeps a pretrained VLM's grounding: which pixel an instruction is about. The tiny backbone here
+starts from random weights and has no such data offline, so this module makes it from the simulator:
+seeded scenes, rendered from the robot's own cameras, each with the task's instruction and the image
+point of what it names (the target, the handle, the button, the receptacle), on Qwen3-VL's [0, 1000]
+scale. The records are in ``services/trainer/vlm.py``'s format and plug into ``vlm.path`` unchanged.
+
+Seeds are the caller's: keep them apart from the evaluation seeds (10000-...) and from the demonstration
+seeds (0-...) so that no evaluated scene is ever seen with its answer.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Where to point for the object the instruction is about, per task goal key (else the target's centre).
+CONTACT_KEYS: tuple[str, ...] = ("handle_pos", "press_point", "lid_edge")
+#: Occluded when the rendered depth at the point is this much nearer than the point itself (metres).
+OCCLUSION_MARGIN = 0.03
+
+
+@dataclass(frozen=True)
+class Point:
+    """One projected point: what it is and where, in Qwen3-VL's [0, 1000] image coordinates."""
+
+    label: str
+    x: int
+    y: int
+
+    def text(self) -> str:
+        return f"({self.x}, {self.y})"
+
+
+def project(p_world: Sequence[float], K: np.ndarray, T_c_w: np.ndarray, width: int, height: int,
+            depth: np.ndarray | None = None, extent: float = 0.0) -> tuple[int, int] | None:
+    """Pixel of a world point on the [0, 1000] scale, or None if behind the camera, off the image or occluded.
+
+    OpenCV pinhole with the principal point at the image centre, pixel centres at integers
+    (``services/simulator/cameras.py``), so pixel u covers [u - 0.5, u + 0.5) and maps to (u + 0.5) / W.
+    ``extent``: how far the visible surface may lie in front of the point (an object's centre is inside it).
+    """
+    pc = T_c_w[:3, :3] @ np.asarray(p_world, float) + T_c_w[:3, 3]
+    if pc[2] <= 1e-6:
+        return None
+    u = K[0, 0] * pc[0] / pc[2] + K[0, 2]
+    v = K[1, 1] * pc[1] / pc[2] + K[1, 2]
+    if not (-0.5 <= u < width - 0.5 and -0.5 <= v < height - 0.5):
+        return None
+    if depth is not None:
+        d = float(depth[int(round(v)), int(round(u))])
+        if 0.0 < d < pc[2] - OCCLUSION_MARGIN - extent:
+            return None
+    return int(round((u + 0.5) / width * 1000)), int(round((v + 0.5) / height * 1000))
+
+
+def _phrase(obj: dict[str, Any], name: str) -> str:
+    colour, noun = obj.get("color"), obj.get("noun")
+    return f"{colour} {noun}" if colour and noun else name.replace("_", " ")
+
+
+def scene_questions(priv: dict[str, Any], instruction: str, rng: np.random.Generator
+                    ) -> list[tuple[str, str, Sequence[float], float]]:
+    """(question, label, world point, extent) for one scene: the instruction's object, its receptacle, one other object.
+
+    The first question is the instruction itself, so the backbone learns to ground the very text the
+    policy is prompted with; the last names a random other object by colour and noun, so look-alikes
+    (same noun, other colour) are told apart by name too.
+    """
+    roles, goal, objects = priv.get("roles", {}), priv.get("goal", {}) or {}, priv.get("objects", {})
+    out: list[tuple[str, str, Sequence[float], float]] = []
+
+    def extent(name: str | None) -> float:
+        return float(max(objects[name].get("size") or [0.0])) if name in objects else 0.0
+
+    target = roles.get("target")
+    contact = next((goal[k] for k in CONTACT_KEYS if k in goal), None)
+    if contact is not None:
+        out.append((f"instruction: {instruction}\nPoint to where the hand should act.", str(target), contact, 0.0))
+    elif target in objects:
+        out.append((f"instruction: {instruction}\nPoint to where the hand should act.", str(target), objects[target]["pos"],
+                    extent(target)))
+    rec = roles.get("receptacle")
+    if rec in objects:
+        out.append(("Point to where the object should go.", str(rec), objects[rec]["pos"], extent(rec)))
+    others = [n for n in objects if n != target and n != rec and objects[n].get("color") and objects[n].get("noun")]
+    if others:
+        n = others[int(rng.integers(len(others)))]
+        out.append((f"Point to the {_phrase(objects[n], n)}.", n, objects[n]["pos"], extent(n)))
+    return out
+
+
+def scene_records(sim: Any, task: str, seed: int, cameras: Sequence[str], image_dir: Path, root: Path
+                  ) -> list[dict[str, Any]]:
+    """Reset one seeded scene, render it, and return one record per camera that sees the first point."""
+    import cv2
+
+    sim.reset(task, seed)
+    priv = sim.privileged()
+    rng = np.random.default_rng(seed)
+    questions = scene_questions(priv, sim.instruction, rng)
+    frames = sim.render(list(cameras))
+    records = []
+    for cam in cameras:
+        fr = frames[cam]
+        h, w = fr.rgb.shape[:2]
+        turns = []
+        for i, (q, label, p, ext) in enumerate(questions):
+            xy = project(p, fr.K, fr.T_c_w, w, h, fr.depth, ext)
+            if xy is None:
+                if i == 0:
+                    break  # the instruction's own object is not visible from this camera: no record
+                continue
+            turns.append({"user": q, "assistant": Point(label, *xy).text()})
+        if not turns:
+            continue
+        hand = priv.get("hand")
+        if hand:
+            turns.append({"user": "Which hand should do it?", "assistant": {"both": "Both hands.", "either": "Either hand."}
+                          .get(hand, f"The {hand} hand.")})
+        name = image_dir / f"{task}_{seed}_{cam}.png"
+        cv2.imwrite(str(name), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
+        records.append({"images": [str(name.relative_to(root))], "texts": turns,
+                        "meta": {"task": task, "seed": seed, "camera": cam}})
+    return records
+
+
+def write_grounding(out: Path | str, tasks: Sequence[str], scenes: int, seed0: int,
+                    image_size: tuple[int, int] = (128, 96), cameras: Sequence[str] = ("head", "chest"),
+                    progress: Callable[[int], None] | None = None,
+                    forbidden_seeds: Iterable[range] = ()) -> dict[str, Any]:
+    """Write ``scenes`` seeded scenes per task to ``out`` (``data.jsonl`` + ``images/``); returns counts.
+
+    Refuses seeds inside ``forbidden_seeds`` (the evaluation's), so an evaluated scene never leaks.
+    """
+    from services.simulator.core import Simulator
+    from services.simulator.tasks import TASKS
+
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown}; see `egosteer sim tasks`")
+    if scenes < 1:
+        raise ValueError("scenes must be >= 1")
+    seeds = range(seed0, seed0 + scenes)
+    for r in forbidden_seeds:
+        if seeds.start < r.stop and r.start < seeds.stop:
+            raise ValueError(f"seeds {seeds.start}-{seeds.stop - 1} overlap the reserved seeds {r.start}-{r.stop - 1}")
+    root = Path(out)
+    image_dir = root / "images"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    counts: dict[str, Any] = {"records": 0, "turns": 0, "per_task": {}}
+    with Simulator(image_size=image_size, cameras=tuple(cameras), depth=True) as sim, \
+            open(root / "data.jsonl", "w") as f:
+        for seed in seeds:  # seed-major: any prefix of the file mixes the tasks
+            for task in tasks:
+                recs = scene_records(sim, task, seed, cameras, image_dir, root)
+                for r in recs:
+                    f.write(json.dumps(r) + "\n")
+                counts["records"] += len(recs)
+                counts["turns"] += sum(len(r["texts"]) for r in recs)
+                counts["per_task"][task] = counts["per_task"].get(task, 0) + len(recs)
+            if progress is not None:
+                progress(1)
+    (root / "manifest.json").write_text(json.dumps({"tasks": list(tasks), "seeds": [seeds.start, seeds.stop - 1],
+                                                    "image_size": list(image_size), "cameras": list(cameras),
+                                                    **counts}, indent=1))
+    return counts
