@@ -189,6 +189,7 @@ def monitor(
     prefix = node.topics.prefix + "/"
     try:
         if once:
+            typer.echo(f"listening for {window:g} s", err=True)  # subscribed: scripts may start publishing
             time.sleep(window)
             snap = mon.snapshot()
             typer.echo(json.dumps(snap, indent=1, default=str) if as_json else render_text(snap, prefix))

@@ -86,7 +86,8 @@ def test_monitor_once_and_rerun_recording(router, robot_id, tmp_path, repo_root)
     env = dict(os.environ, EGOSTEER_ZENOH_CONNECT=router, EGOSTEER_ROBOT_ID=robot_id)
     mon = subprocess.Popen([sys.executable, "-m", "services.cli", "monitor", "--once", "--window", "4", "--rerun", str(rrd)],
                            cwd=repo_root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    # wait until the monitor is subscribed (a fixed sleep lost the frames when the machine was busy)
+    assert mon.stderr.readline().startswith("listening for 4 s"), "the monitor says when it listens"
     p = start_peer("frames", router, robot_id, 60)
     p.wait(20)
     out, err = mon.communicate(timeout=60)
