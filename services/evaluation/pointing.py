@@ -10,21 +10,16 @@ better than that has not learned where the instruction's object is.
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-POINT_RE = re.compile(r"\(\s*(\d+)\s*,\s*(\d+)\s*\)")
+from services.simulator.grounding import parse_point
+
 #: A point "hits" when it is this close to the truth (5 % of the image side on the [0, 1000] scale: ~6 px at 128x96).
 HIT_RADIUS = 50.0
-
-
-def parse_point(text: str) -> tuple[int, int] | None:
-    m = POINT_RE.search(text)
-    return (int(m[1]), int(m[2])) if m else None
 
 
 class Pointer:

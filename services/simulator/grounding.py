@@ -14,8 +14,8 @@ seeds (0-...) so that no evaluated scene is ever seen with its answer.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,16 +27,18 @@ CONTACT_KEYS: tuple[str, ...] = ("handle_pos", "press_point", "lid_edge")
 OCCLUSION_MARGIN = 0.03
 
 
-@dataclass(frozen=True)
-class Point:
-    """One projected point: what it is and where, in Qwen3-VL's [0, 1000] image coordinates."""
+#: The answer format, Qwen3-VL's plain point "(x, y)"; :func:`parse_point` reads it back (eval-pointing).
+POINT_RE = re.compile(r"\(\s*(\d+)\s*,\s*(\d+)\s*\)")
 
-    label: str
-    x: int
-    y: int
 
-    def text(self) -> str:
-        return f"({self.x}, {self.y})"
+def format_point(x: int, y: int) -> str:
+    return f"({x}, {y})"
+
+
+def parse_point(text: str) -> tuple[int, int] | None:
+    """The first "(x, y)" in a text, or None."""
+    m = POINT_RE.search(text)
+    return (int(m[1]), int(m[2])) if m else None
 
 
 def project(p_world: Sequence[float], K: np.ndarray, T_c_w: np.ndarray, width: int, height: int,
@@ -81,12 +83,12 @@ def scene_questions(priv: dict[str, Any], instruction: str, rng: np.random.Gener
         return float(max(objects[name].get("size") or [0.0])) if name in objects else 0.0
 
     target = roles.get("target")
+    first = f"instruction: {instruction}\nPoint to where the hand should act."
     contact = next((goal[k] for k in CONTACT_KEYS if k in goal), None)
     if contact is not None:
-        out.append((f"instruction: {instruction}\nPoint to where the hand should act.", str(target), contact, 0.0))
+        out.append((first, str(target), contact, 0.0))
     elif target in objects:
-        out.append((f"instruction: {instruction}\nPoint to where the hand should act.", str(target), objects[target]["pos"],
-                    extent(target)))
+        out.append((first, str(target), objects[target]["pos"], extent(target)))
     rec = roles.get("receptacle")
     if rec in objects:
         out.append(("Point to where the object should go.", str(rec), objects[rec]["pos"], extent(rec)))
@@ -118,7 +120,7 @@ def scene_records(sim: Any, task: str, seed: int, cameras: Sequence[str], image_
                 if i == 0:
                     break  # the instruction's own object is not visible from this camera: no record
                 continue
-            turns.append({"user": q, "assistant": Point(label, *xy).text()})
+            turns.append({"user": q, "assistant": format_point(*xy)})
         if not turns:
             continue
         hand = priv.get("hand")

@@ -6,7 +6,8 @@ import json
 
 from typer.testing import CliRunner
 
-from services.evaluation.pointing import HIT_RADIUS, parse_point, summarize
+from services.evaluation.pointing import HIT_RADIUS, summarize
+from services.simulator.grounding import parse_point
 
 
 def test_parse_point() -> None:
