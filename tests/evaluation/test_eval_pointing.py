@@ -40,3 +40,38 @@ def test_eval_pointing_cli_on_a_grounding_export(fixed_checkpoint, tmp_path) -> 
     assert res["all"]["n"] == n and "| press_button |" in r.output
     r = CliRunner().invoke(app, ["eval-pointing", "--checkpoint", str(fixed_checkpoint), "--data", str(tmp_path)])
     assert r.exit_code == 2 and "error" in r.output
+
+
+def test_grounding_probe_changes_token_merging_and_keeps_the_tower(fixed_checkpoint, tmp_path) -> None:
+    """benchmarks/grounding_probe.py --merge 1: every tensor but the mergers comes from the checkpoint, the
+    result is a checkpoint with 4x the image tokens that eval-pointing reads like any other."""
+    import importlib.util
+
+    import torch
+
+    from services.evaluation.pointing import Pointer
+    from services.policy.model.checkpoint import load_checkpoint
+    from services.simulator.grounding import write_grounding
+
+    spec = importlib.util.spec_from_file_location("grounding_probe", "benchmarks/grounding_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    write_grounding(tmp_path / "g", ["press_button"], scenes=1, seed0=400_000, image_size=(64, 64))
+    out = tmp_path / "m1"
+    assert probe.main(["--checkpoint", str(fixed_checkpoint), "--data", str(tmp_path / "g"), "--out", str(out),
+                       "--merge", "1", "--max-steps", "2", "--batch", "2"]) == 0
+    src, new = load_checkpoint(fixed_checkpoint), load_checkpoint(out)
+    assert new.config.backbone.spatial_merge_size == 1 and src.config.backbone.spatial_merge_size == 2
+    fresh = json.loads((out / "metadata.json").read_text())["new_tensors"]
+    assert fresh and all("merger" in k for k in fresh), fresh
+    a, b = src.model.state_dict(), new.model.state_dict()
+    assert all(a[k].shape == b[k].shape for k in b if k not in fresh)
+    # the tower's position table is the copy (2 warm-up steps from it); the new merger reads one patch, not 2x2
+    assert torch.allclose(a["backbone.qwen.visual.pos_embed.weight"], b["backbone.qwen.visual.pos_embed.weight"], atol=1e-2)
+    assert b["backbone.qwen.visual.merger.linear_fc1.weight"].shape[1] * 4 == a["backbone.qwen.visual.merger.linear_fc1.weight"].shape[1]
+    rec = json.loads((tmp_path / "g" / "data.jsonl").read_text().splitlines()[0])
+    item = Pointer(out).encoder.encode(str(tmp_path / "g"), rec)
+    n_img = int((item["input_ids"] == new.config.backbone.image_token_id).sum())
+    item2 = Pointer(fixed_checkpoint).encoder.encode(str(tmp_path / "g"), rec)
+    assert n_img == 4 * int((item2["input_ids"] == src.config.backbone.image_token_id).sum())
+    assert isinstance(Pointer(out).answer(tmp_path / "g", rec["images"][0], rec["texts"][0]["user"]), str)
