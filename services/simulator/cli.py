@@ -76,11 +76,12 @@ def grounding(
     seed0: Annotated[int, typer.Option(help="first scene seed (kept clear of the evaluation seeds 10000-10999)")] = 200_000,
     width: int = 128,
     height: int = 96,
+    others: Annotated[int, typer.Option(help="other objects named by colour and noun per record (0: all)")] = 1,
 ) -> None:
     """Export pointing conversations from seeded scenes for VLM co-training (``vlm.path`` in a recipe).
 
     Each record is one camera's render with the task instruction and the [0, 1000] image point of what it
-    names, a receptacle if any, one other object by colour and noun, and which hand.
+    names, a receptacle if any, other objects by colour and noun (``--others``), and which hand.
     """
     from rich.progress import Progress
 
@@ -92,7 +93,7 @@ def grounding(
             job = bar.add_task("scenes", total=scenes)
             counts = write_grounding(out, names, scenes, seed0, image_size=(width, height),
                                      progress=lambda n: bar.advance(job, n),
-                                     forbidden_seeds=[range(10_000, 11_000)])
+                                     forbidden_seeds=[range(10_000, 11_000)], others=others)
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -68,13 +68,14 @@ def _phrase(obj: dict[str, Any], name: str) -> str:
     return f"{colour} {noun}" if colour and noun else name.replace("_", " ")
 
 
-def scene_questions(priv: dict[str, Any], instruction: str, rng: np.random.Generator
+def scene_questions(priv: dict[str, Any], instruction: str, rng: np.random.Generator, others: int = 1
                     ) -> list[tuple[str, str, Sequence[float], float]]:
-    """(question, label, world point, extent) for one scene: the instruction's object, its receptacle, one other object.
+    """(question, label, world point, extent) for one scene: the instruction's object, its receptacle, other objects.
 
     The first question is the instruction itself, so the backbone learns to ground the very text the
-    policy is prompted with; the last names a random other object by colour and noun, so look-alikes
-    (same noun, other colour) are told apart by name too.
+    policy is prompted with; the last ones name ``others`` random other objects (0: every one, in a random
+    order) by colour and noun, so look-alikes (same noun, other colour) are told apart by name too. Naming
+    them all gives one image as many binding examples as it has objects, for one pass of its tokens.
     """
     roles, goal, objects = priv.get("roles", {}), priv.get("goal", {}) or {}, priv.get("objects", {})
     out: list[tuple[str, str, Sequence[float], float]] = []
@@ -92,22 +93,29 @@ def scene_questions(priv: dict[str, Any], instruction: str, rng: np.random.Gener
     rec = roles.get("receptacle")
     if rec in objects:
         out.append(("Point to where the object should go.", str(rec), objects[rec]["pos"], extent(rec)))
-    others = [n for n in objects if n != target and n != rec and objects[n].get("color") and objects[n].get("noun")]
-    if others:
-        n = others[int(rng.integers(len(others)))]
-        out.append((f"Point to the {_phrase(objects[n], n)}.", n, objects[n]["pos"], extent(n)))
+    names = [n for n in objects if n != target and n != rec and objects[n].get("color") and objects[n].get("noun")]
+    if others < 0:
+        raise ValueError("others must be >= 0 (0: every other object)")
+    if names:
+        if others == 1:  # one draw, as the first exports did (their records stay reproducible)
+            picked = [names[int(rng.integers(len(names)))]]
+        else:
+            order = [names[i] for i in rng.permutation(len(names))]
+            picked = order if others == 0 else order[:others]
+        for n in picked:
+            out.append((f"Point to the {_phrase(objects[n], n)}.", n, objects[n]["pos"], extent(n)))
     return out
 
 
-def scene_records(sim: Any, task: str, seed: int, cameras: Sequence[str], image_dir: Path, root: Path
-                  ) -> list[dict[str, Any]]:
+def scene_records(sim: Any, task: str, seed: int, cameras: Sequence[str], image_dir: Path, root: Path,
+                  others: int = 1) -> list[dict[str, Any]]:
     """Reset one seeded scene, render it, and return one record per camera that sees the first point."""
     import cv2
 
     sim.reset(task, seed)
     priv = sim.privileged()
     rng = np.random.default_rng(seed)
-    questions = scene_questions(priv, sim.instruction, rng)
+    questions = scene_questions(priv, sim.instruction, rng, others)
     frames = sim.render(list(cameras))
     records = []
     for cam in cameras:
@@ -137,9 +145,10 @@ def scene_records(sim: Any, task: str, seed: int, cameras: Sequence[str], image_
 def write_grounding(out: Path | str, tasks: Sequence[str], scenes: int, seed0: int,
                     image_size: tuple[int, int] = (128, 96), cameras: Sequence[str] = ("head", "chest"),
                     progress: Callable[[int], None] | None = None,
-                    forbidden_seeds: Iterable[range] = ()) -> dict[str, Any]:
+                    forbidden_seeds: Iterable[range] = (), others: int = 1) -> dict[str, Any]:
     """Write ``scenes`` seeded scenes per task to ``out`` (``data.jsonl`` + ``images/``); returns counts.
 
+    ``others``: how many other objects each record names by colour and noun (0: all of them).
     Refuses seeds inside ``forbidden_seeds`` (the evaluation's), so an evaluated scene never leaks.
     """
     from services.simulator.core import Simulator
@@ -162,7 +171,7 @@ def write_grounding(out: Path | str, tasks: Sequence[str], scenes: int, seed0: i
             open(root / "data.jsonl", "w") as f:
         for seed in seeds:  # seed-major: any prefix of the file mixes the tasks
             for task in tasks:
-                recs = scene_records(sim, task, seed, cameras, image_dir, root)
+                recs = scene_records(sim, task, seed, cameras, image_dir, root, others)
                 for r in recs:
                     f.write(json.dumps(r) + "\n")
                 counts["records"] += len(recs)
@@ -172,5 +181,5 @@ def write_grounding(out: Path | str, tasks: Sequence[str], scenes: int, seed0: i
                 progress(1)
     (root / "manifest.json").write_text(json.dumps({"tasks": list(tasks), "seeds": [seeds.start, seeds.stop - 1],
                                                     "image_size": list(image_size), "cameras": list(cameras),
-                                                    **counts}, indent=1))
+                                                    "others": others, **counts}, indent=1))
     return counts

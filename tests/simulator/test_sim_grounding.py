@@ -77,3 +77,29 @@ def test_evaluation_seeds_are_refused(tmp_path) -> None:
         write_grounding(tmp_path, ["pick_up_object"], scenes=5, seed0=9_998, forbidden_seeds=[range(10_000, 11_000)])
     with pytest.raises(ValueError, match="unknown tasks"):
         write_grounding(tmp_path, ["fly_away"], scenes=1, seed0=0)
+
+
+def test_others_zero_names_every_other_object_each_at_its_colour(tmp_path) -> None:
+    """--others 0: each record names every other coloured object it can see, and each point lands on its colour."""
+    one = write_grounding(tmp_path / "one", ["pick_up_object"], scenes=2, seed0=300_000)
+    every = write_grounding(tmp_path / "all", ["pick_up_object"], scenes=2, seed0=300_000, others=0)
+    assert every["records"] == one["records"] and every["turns"] > one["turns"]
+    rows = [json.loads(line) for line in (tmp_path / "all" / "data.jsonl").read_text().splitlines()]
+    named = total = 0
+    for r in rows:
+        img = np.asarray(Image.open(tmp_path / "all" / r["images"][0]).convert("RGB"), float) / 255.0
+        h, w = img.shape[:2]
+        asked = [t["user"] for t in r["texts"] if t["user"].startswith("Point to the ")]
+        assert len(asked) == len(set(asked)), "no object is asked for twice"
+        for t in r["texts"]:
+            colour = next((c for c in COLORS if t["user"].startswith(f"Point to the {c} ")), None)
+            if colour is None:
+                continue
+            x, y = (int(v) for v in POINT.match(t["assistant"]).groups())
+            px = img[min(h - 1, int(y / 1000 * h)), min(w - 1, int(x / 1000 * w))]
+            dists = {c: np.linalg.norm(px - np.array(rgb[:3])) for c, rgb in COLORS.items()}
+            named += min(dists, key=dists.get) == colour or dists[colour] < 0.35
+            total += 1
+    assert total > one["records"] and named >= 0.7 * total, (named, total)  # most points land on their colour (8 of 10 here)
+    with pytest.raises(ValueError, match="others"):
+        write_grounding(tmp_path / "bad", ["pick_up_object"], scenes=1, seed0=300_000, others=-1)
