@@ -4,7 +4,8 @@ Session 11 found that the tiny backbone (patch 8, 2x2 token merging: 8x6 tokens 
 learns to point at large objects but not at a small named ball, block or button, on its training records
 too. This probe fine-tunes a checkpoint's backbone on grounding conversations alone (``egosteer sim
 grounding``), for the same wall time, with the checkpoint's token merging or with a finer one
-(``--merge 1``: 16x12 tokens). The vision tower's patch embedding, blocks and position embeddings keep
+(``--merge 1``: 16x12 tokens), optionally with a pointer head (``--point-dim 64``) whose loss picks the
+image token that holds the named point. The vision tower's patch embedding, blocks and position embeddings keep
 their shapes and weights under any merge size; only the mergers that fold patch groups into the
 language model's width are new (randomly initialised). The result is a policy checkpoint, so
 ``egosteer eval-pointing`` scores it as any other, and ``egosteer train dagger --checkpoint`` can start
@@ -13,6 +14,9 @@ a policy from it.
     .venv/bin/python benchmarks/grounding_probe.py --checkpoint models/egosteer-tiny-sim \
         --data runs/s12/grounding --minutes 25 --merge 1 --out runs/s12/probe_m1
     .venv/bin/egosteer eval-pointing --checkpoint runs/s12/probe_m1 --data runs/s12/grounding_val --limit 120
+    # with a pointer head, scored by the head's token choice:
+    .venv/bin/python benchmarks/grounding_probe.py ... --point-dim 64 --out runs/s13/probe_head
+    .venv/bin/egosteer eval-pointing --checkpoint runs/s13/probe_head --data ... --limit 120 --head
 """
 
 from __future__ import annotations
@@ -48,6 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", required=True, help="grounding export (data.jsonl) to train on")
     ap.add_argument("--out", required=True, help="where the fine-tuned checkpoint goes")
     ap.add_argument("--merge", type=int, default=None, help="spatial merge size (default: the checkpoint's)")
+    ap.add_argument("--point-dim", type=int, default=None,
+                    help="give the backbone a pointer head of this width (default: the checkpoint's, 0 = none)")
+    ap.add_argument("--point-weight", type=float, default=1.0, help="weight of the pointer loss (with a head)")
+    ap.add_argument("--text-weight", type=float, default=1.0, help="weight of the next-token loss")
     ap.add_argument("--minutes", type=float, default=25.0, help="wall-time budget of the training loop")
     ap.add_argument("--max-steps", type=int, default=100_000)
     ap.add_argument("--batch", type=int, default=16, help="conversations per step")
@@ -73,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg_d = ck.config.to_dict()
     if args.merge is not None:
         cfg_d["backbone"]["spatial_merge_size"] = args.merge
+    if args.point_dim is not None:
+        cfg_d["backbone"]["point_head_dim"] = args.point_dim
     cfg = EgoSteerConfig.from_dict(cfg_d)
     model = build_model(cfg, seed=args.seed)
     copied, fresh = transplant(ck.model.state_dict(), model)
@@ -95,23 +105,31 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     log: list[dict] = []
     window: list[float] = []
+    pwindow: list[float] = []
     step = 0
     while step < args.max_steps and time.monotonic() - t0 < args.minutes * 60:
         warm = min(1.0, (step + 1) / max(1, args.warmup))
         for g, b in zip(opt.param_groups, base):
             g["lr"] = b * warm
-        loss = model.vlm_loss(source.next_batch())
+        text, point = model.vlm_losses(source.next_batch())
+        loss = args.text_weight * text
+        if point is not None and args.point_weight > 0:
+            loss = loss + args.point_weight * point
+            pwindow.append(float(point.detach()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         step += 1
-        window.append(float(loss.detach()))
+        window.append(float(text.detach()))
         if step % 20 == 0:
             row = {"step": step, "loss": sum(window) / len(window), "min": (time.monotonic() - t0) / 60}
+            if pwindow:
+                row["point"] = sum(pwindow) / len(pwindow)
             log.append(row)
-            window = []
-            print(f"[probe] step {step} loss {row['loss']:.3f} ({row['min']:.1f} min)", flush=True)
+            window, pwindow = [], []
+            pt = f" point {row['point']:.3f}" if "point" in row else ""
+            print(f"[probe] step {step} loss {row['loss']:.3f}{pt} ({row['min']:.1f} min)", flush=True)
     model.eval()
     out = Path(args.out)
     save_checkpoint(out, model, transform, include_world_model=False, overwrite=True,

@@ -167,6 +167,8 @@ def eval_pointing_command(
                                             "never used)")],
     limit: Annotated[Optional[int], typer.Option(help="score at most this many records")] = None,
     out: Annotated[Optional[Path], typer.Option(help="write the summary JSON here")] = None,
+    head: Annotated[bool, typer.Option(help="score the pointer head's choice of image token (its centre) "
+                                            "instead of the decoded answer (checkpoints trained with one)")] = False,
 ) -> None:
     """Does the backbone point at what the instruction names? Greedy answers to each record's first question,
     scored in [0, 1000] image units against a constant point per task (it knows the task, not the scene)."""
@@ -181,15 +183,19 @@ def eval_pointing_command(
     try:
         with Progress(transient=True, console=console) as bar:
             job = bar.add_task("records", total=limit)
-            res = evaluate_pointing(checkpoint, data, limit, progress=lambda _r: bar.advance(job, 1))
+            res = evaluate_pointing(checkpoint, data, limit, progress=lambda _r: bar.advance(job, 1), head=head)
     except (ValueError, FileNotFoundError) as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)
     r = res["hit_radius"]
     console.print(f"| task | records | parsed | mean error | hits (<= {r:.0f}) | constant point: error, hits |")
     console.print("|---|---|---|---|---|---|")
+    if head:
+        console.print("(pointer head: the centre of the token it picks; 'parsed' counts picks of the true token)")
     for name, b in [*res["per_task"].items(), ("all", res["all"])]:
         err = f"{b['mean_error']:.0f}" if b["mean_error"] is not None else "-"
+        if head:
+            b = {**b, "parsed": b.get("same_token", 0)}
         console.print(f"| {name} | {b['n']} | {b['parsed']} | {err} | {b['hits']} | "
                       f"{b['baseline_mean_error']:.0f}, {b['baseline_hits']} |")
     if out is not None:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from services.simulator.grounding import parse_point
+from shared.points import parse_point
 
 #: A point "hits" when it is this close to the truth (5 % of the image side on the [0, 1000] scale: ~6 px at 128x96).
 HIT_RADIUS = 50.0
@@ -66,10 +66,46 @@ class Pointer:
                 out.append(nxt)
         return self.tok.decode(out)
 
+    def cell(self, xy: tuple[float, float], image_hw: tuple[int, int] | None = None) -> int:
+        """The merged image token that holds a [0, 1000] point, at the model's image size."""
+        from shared.points import point_cell
+
+        b, i = self.config.backbone, self.config.inputs
+        h, w = image_hw or (i.image_height, i.image_width)
+        unit = b.patch_size * b.spatial_merge_size
+        return point_cell(xy[0], xy[1], w // unit, h // unit)
+
+    def head_point(self, root: Path | str, image: str, question: str) -> str:
+        """The pointer head's answer: the centre of the image token it scores highest, as "(x, y)"."""
+        import torch
+
+        from services.trainer.vlm import collate_vlm
+        from shared.points import cell_centre, format_point
+
+        bb, b = self.model.backbone, self.config.backbone
+        if bb.point_head is None:
+            raise ValueError("this checkpoint has no pointer head (backbone.point_head_dim is 0)")
+        item = self.encoder.encode(str(root), {"images": [image], "texts": [{"user": question, "assistant": ""}]})
+        first = int(np.argmax(item["labels"] != -100))  # the prompt ends here; its last token is the query
+        x = dict(item, input_ids=item["input_ids"][:first], labels=item["labels"][:first],
+                 mm_token_type_ids=item["mm_token_type_ids"][:first])
+        batch = collate_vlm([x], pad_id=0)
+        with torch.no_grad():
+            h = bb.qwen(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"],
+                        pixel_values=batch["pixel_values"], image_grid_thw=batch["image_grid_thw"],
+                        mm_token_type_ids=batch["mm_token_type_ids"], use_cache=False).last_hidden_state
+            bb.qwen.rope_deltas = None
+            scores, _ = bb.point_scores(h, batch["input_ids"], torch.tensor([[0, first - 1, 0]]))
+        _, gh, gw = item["grid"]
+        m = b.spatial_merge_size
+        cx, cy = cell_centre(int(scores[0].argmax()), gw // m, gh // m)
+        return format_point(round(cx), round(cy))
+
 
 def evaluate_pointing(checkpoint: Path | str, data_dir: Path | str, limit: int | None = None,
-                      progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """Score the first question of each record (at most ``limit``); per task and overall."""
+                      progress: Callable[[dict[str, Any]], None] | None = None, head: bool = False) -> dict[str, Any]:
+    """Score the first question of each record (at most ``limit``); per task and overall. ``head``: score
+    the pointer head's token choice (its centre) instead of the decoded text answer."""
     root = Path(data_dir)
     rows = [json.loads(line) for line in (root / "data.jsonl").read_text().splitlines() if line.strip()]
     rows = rows[:limit] if limit else rows
@@ -82,8 +118,10 @@ def evaluate_pointing(checkpoint: Path | str, data_dir: Path | str, limit: int |
         truth = parse_point(truth_text)
         if truth is None:
             continue
-        ans = pointer.answer(root, r["images"][0], q)
+        ans = (pointer.head_point if head else pointer.answer)(root, r["images"][0], q)
         res = {"task": r.get("meta", {}).get("task", "?"), "truth": truth, "answer": ans, "point": parse_point(ans)}
+        if head:  # did it pick the token that holds the truth? (its centre can be ~60 units off even then)
+            res["same_token"] = res["point"] is not None and pointer.cell(res["point"]) == pointer.cell(truth)
         results.append(res)
         if progress is not None:
             progress(res)
@@ -104,7 +142,8 @@ def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
         parsed = [r for r in rs if r["point"] is not None]
         err = np.array([np.hypot(*(np.array(r["point"], float) - r["truth"])) for r in parsed])
         base = np.array([np.hypot(*(np.array(r["truth"], float) - task_mean[r["task"]])) for r in rs])
-        return {"n": len(rs), "parsed": len(parsed),
+        same = [r["same_token"] for r in rs if "same_token" in r]
+        return {"n": len(rs), "parsed": len(parsed), **({"same_token": int(sum(same))} if same else {}),
                 "mean_error": float(err.mean()) if len(err) else None,
                 "median_error": float(np.median(err)) if len(err) else None,
                 "hits": int((err <= HIT_RADIUS).sum()),

@@ -14,31 +14,18 @@ seeds (0-...) so that no evaluated scene is ever seen with its answer.
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from shared.points import format_point
+
 #: Where to point for the object the instruction is about, per task goal key (else the target's centre).
 CONTACT_KEYS: tuple[str, ...] = ("handle_pos", "press_point", "lid_edge")
 #: Occluded when the rendered depth at the point is this much nearer than the point itself (metres).
 OCCLUSION_MARGIN = 0.03
-
-
-#: The answer format, Qwen3-VL's plain point "(x, y)"; :func:`parse_point` reads it back (eval-pointing).
-POINT_RE = re.compile(r"\(\s*(\d+)\s*,\s*(\d+)\s*\)")
-
-
-def format_point(x: int, y: int) -> str:
-    return f"({x}, {y})"
-
-
-def parse_point(text: str) -> tuple[int, int] | None:
-    """The first "(x, y)" in a text, or None."""
-    m = POINT_RE.search(text)
-    return (int(m[1]), int(m[2])) if m else None
 
 
 def project(p_world: Sequence[float], K: np.ndarray, T_c_w: np.ndarray, width: int, height: int,

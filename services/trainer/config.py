@@ -81,6 +81,8 @@ class VLMConfig:
     max_tokens: int = 512  # longer conversations are skipped (counted)
     max_pixels: int | None = None  # None: the model's image_height * image_width
     loss_weight: float | None = None  # None: model config vlm_loss_weight (0.05)
+    # weight of the pointer loss on point answers (needs model.overrides backbone.point_head_dim > 0)
+    point_loss_weight: float = 0.0
 
 
 @dataclass
@@ -232,6 +234,8 @@ class TrainConfig:
             raise ConfigError("data.norm_stats: checkpoint needs init.checkpoint")
         if self.vlm.batch_size < 0:
             raise ConfigError("vlm.batch_size must be >= 0")
+        if self.vlm.point_loss_weight < 0:
+            raise ConfigError("vlm.point_loss_weight must be >= 0")
         return self
 
 

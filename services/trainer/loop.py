@@ -117,7 +117,10 @@ def build_run_model(cfg: TrainConfig, model_cfg: Any, device: torch.device):
             state = {**{k: v for k, v in model.state_dict().items() if k.startswith("world_model.")},
                      **src.model.state_dict()}
         missing, unexpected = model.load_state_dict(state, strict=False)
-        if [k for k in missing if not k.startswith("world_model.")] or unexpected:
+        fresh_head = [k for k in missing if k.startswith("backbone.point_head.")]
+        if fresh_head:  # a pointer head added for co-training starts from its initialisation
+            log.info("init checkpoint %s has no pointer head: it starts fresh", cfg.init.checkpoint)
+        if [k for k in missing if not k.startswith(("world_model.", "backbone.point_head."))] or unexpected:
             raise ConfigError(f"init checkpoint {cfg.init.checkpoint} does not fit the model config "
                               f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
         del src
@@ -267,6 +270,10 @@ class Trainer:
             vlm_spec = VLMSpec.from_dir(cfg.vlm.path, cfg.vlm.batch_size,
                                         VLMEncoder(mc, tokenizer, cfg.vlm.max_tokens, cfg.vlm.max_pixels))
         self.vlm_weight = mc.vlm_loss_weight if cfg.vlm.loss_weight is None else cfg.vlm.loss_weight
+        self.point_weight = cfg.vlm.point_loss_weight
+        if self.point_weight > 0 and mc.backbone.point_head_dim <= 0:
+            raise ConfigError("vlm.point_loss_weight > 0 needs a pointer head: set model.overrides "
+                              "{backbone: {point_head_dim: 64}}")
         spec = StreamSpec(
             datasets=specs, model_cfg=mc, transform=self.transform, seed=cfg.seed, rank=info.rank, world=info.world,
             streams=cfg.data.streams, micro_batch=self.micro_batch, buffer_size=cfg.data.buffer_size,
@@ -345,7 +352,7 @@ class Trainer:
             gc.freeze()  # the long-lived setup objects are never scanned again
             gc.disable()
         window = {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0, "flops_total": 0.0,
-                  "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0, "digests": []}
+                  "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0, "digests": [], "point": 0.0}
         last: dict[str, Any] = {}
         last_ckpt = None
         try:
@@ -364,10 +371,13 @@ class Trainer:
                     with self._autocast():
                         out = model.compute_loss(batch, teacher=self.teacher, generator=gen)
                         loss = out.loss
-                        l_vlm = None
-                        if item.get("vlm") is not None and self.vlm_weight > 0:
-                            l_vlm = model.vlm_loss(_to_device(item["vlm"], self.device))
+                        l_vlm = l_point = None
+                        if item.get("vlm") is not None and (self.vlm_weight > 0 or self.point_weight > 0):
+                            l_vlm, l_point = model.vlm_losses(_to_device(item["vlm"], self.device))
                             loss = loss + self.vlm_weight * l_vlm
+                            if l_point is not None and self.point_weight > 0:
+                                loss = loss + self.point_weight * l_point
+                                window["point"] += float(l_point.detach())
                     (loss / o.grad_accum).backward()
                     window["sums"] += torch.tensor([
                         float(loss.detach()), float(out.cfm.detach()), float(out.wm.detach()) if out.wm is not None else 0.0,
@@ -400,7 +410,7 @@ class Trainer:
                     last = self._log(window, lrs, gnorm_f, frozen, all_reduce_mean)
                     window = {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0,
                               "flops_total": 0.0, "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0,
-                              "digests": []}
+                              "digests": [], "point": 0.0}
                 self.sink.advance()
                 stop = self._stop_requested()
                 if self.step % cfg.checkpoint.every == 0 or self.step == o.steps or stop:
@@ -425,7 +435,7 @@ class Trainer:
 
     def _log(self, w: dict[str, Any], lrs: dict[str, float], gnorm: float, frozen: bool, reduce) -> dict[str, Any]:
         info = self.info
-        vals = torch.cat([w["sums"], torch.tensor([w["tokens"], w["flops"], w["flops_total"], float(w["samples"])],
+        vals = torch.cat([w["sums"], torch.tensor([w["tokens"], w["flops"], w["flops_total"], float(w["samples"]), w["point"]],
                                                   dtype=torch.float64)]).to(self.device if info.distributed else "cpu")
         if info.distributed:
             vals = reduce(vals, info) * info.world  # sums over ranks
@@ -434,7 +444,7 @@ class Trainer:
         dt = max(time.perf_counter() - w["t0"], 1e-9)
         rec: dict[str, Any] = {
             "loss": float(vals[0]) / n, "loss/cfm": float(vals[1]) / n, "loss/wm": float(vals[2]) / n,
-            "loss/vlm": float(vals[3]) / n, "grad_norm": gnorm, **{f"lr/{k}": v for k, v in lrs.items()},
+            "loss/vlm": float(vals[3]) / n, "loss/point": float(vals[9]) / n, "grad_norm": gnorm, **{f"lr/{k}": v for k, v in lrs.items()},
             "samples_per_s": float(vals[8]) / dt, "tokens_per_s": float(vals[5]) / dt,
             "tflops_per_s": float(vals[6]) / dt / 1e12,
             "mfu": float(vals[6]) / dt / (self.peak * info.world) if self.peak else 0.0,

@@ -14,6 +14,8 @@ already on Qwen3-VL's [0, 1000] scale: converting them is the exporter's job.
 Each conversation is laid out with Qwen3-VL's chat template (``<|im_start|>user ... <|im_end|>``),
 the image as ``<|vision_start|><|image_pad|>*n<|vision_end|>`` in the first user turn, patchified in
 Qwen's order (the frame repeated for the temporal patch); only assistant tokens are supervised.
+An answer that is a point "(x, y)" also gives the pointer head a target: the merged image token that
+holds it (``point_index`` in the batch, used when the backbone has a head).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 import torch
 
 from services.trainer.episodes import WarnOnce
+from shared.points import parse_point, point_cell
 
 
 class VLMRecordError(ValueError):
@@ -134,6 +137,9 @@ class VLMEncoder:
             labels.extend(toks if supervised else [-100] * len(toks))
 
         S, E = self.ids["<|im_start|>"], self.ids["<|im_end|>"]
+        points: list[tuple[int, int]] = []  # (query position, image token) of each point answer
+        cols = grid[2] // b.spatial_merge_size if grid else 0
+        rows = grid[1] // b.spatial_merge_size if grid else 0
         for k, (user, answer) in enumerate(turns):
             add([S] + self._text("user\n"), False)
             if k == 0 and n_img:
@@ -146,6 +152,9 @@ class VLMEncoder:
             else:
                 add(self._text(user.replace("<image>", "")), False)
             add([E] + self._text("\n") + [S] + self._text("assistant\n"), False)
+            xy = parse_point(answer) if n_img else None
+            if xy is not None:  # the state that starts the answer is the pointer's query
+                points.append((len(ids) - 1, point_cell(xy[0], xy[1], cols, rows)))
             add(self._text(answer) + [E], True)
             add(self._text("\n"), False)
         if len(ids) > self.max_tokens:
@@ -157,6 +166,7 @@ class VLMEncoder:
             "mm_token_type_ids": (ids_a == b.image_token_id).astype(np.int64),
             "pixel_values": pix,
             "grid": grid,
+            "points": np.asarray(points, np.int64).reshape(-1, 2),
         }
 
 
@@ -173,6 +183,12 @@ def collate_vlm(items: list[dict[str, Any]], pad_id: int) -> dict[str, torch.Ten
         ids[j, :n], lab[j, :n], att[j, :n], typ[j, :n] = x["input_ids"], x["labels"], 1, x["mm_token_type_ids"]
     out = {"input_ids": torch.from_numpy(ids), "labels": torch.from_numpy(lab),
            "attention_mask": torch.from_numpy(att), "mm_token_type_ids": torch.from_numpy(typ)}
+    pts = [np.zeros((0, 3), np.int64)]  # (sample, query position, image token)
+    for j, x in enumerate(items):
+        p = x.get("points")
+        if p is not None and len(p):
+            pts.append(np.concatenate([np.full((len(p), 1), j, np.int64), p], 1))
+    out["point_index"] = torch.from_numpy(np.concatenate(pts))
     imgs = [x for x in items if x["pixel_values"] is not None]
     if imgs:
         out["pixel_values"] = torch.from_numpy(np.concatenate([x["pixel_values"] for x in imgs]))

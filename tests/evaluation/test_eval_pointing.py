@@ -7,7 +7,7 @@ import json
 from typer.testing import CliRunner
 
 from services.evaluation.pointing import HIT_RADIUS, summarize
-from services.simulator.grounding import parse_point
+from shared.points import parse_point
 
 
 def test_parse_point() -> None:
@@ -75,3 +75,38 @@ def test_grounding_probe_changes_token_merging_and_keeps_the_tower(fixed_checkpo
     item2 = Pointer(fixed_checkpoint).encoder.encode(str(tmp_path / "g"), rec)
     assert n_img == 4 * int((item2["input_ids"] == src.config.backbone.image_token_id).sum())
     assert isinstance(Pointer(out).answer(tmp_path / "g", rec["images"][0], rec["texts"][0]["user"]), str)
+
+
+def test_probe_with_a_pointer_head_is_scored_by_eval_pointing_head(fixed_checkpoint, tmp_path) -> None:
+    """benchmarks/grounding_probe.py --point-dim: the head is new, everything else copied; eval-pointing
+    --head scores its token choice (a point at a token centre) and counts picks of the true token; a
+    checkpoint without a head is refused with a clear error."""
+    import importlib.util
+
+    from services.cli import _mount_subapps, app
+    from services.policy.model.checkpoint import load_checkpoint
+    from services.simulator.grounding import write_grounding
+
+    spec = importlib.util.spec_from_file_location("grounding_probe", "benchmarks/grounding_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    write_grounding(tmp_path / "g", ["press_button"], scenes=2, seed0=400_000)
+    out = tmp_path / "head"
+    assert probe.main(["--checkpoint", str(fixed_checkpoint), "--data", str(tmp_path / "g"), "--out", str(out),
+                       "--point-dim", "16", "--max-steps", "2", "--batch", "2"]) == 0
+    fresh = json.loads((out / "metadata.json").read_text())["new_tensors"]
+    assert fresh and all(k.startswith("backbone.point_head.") for k in fresh), fresh
+    assert load_checkpoint(out).model.backbone.point_head is not None
+    _mount_subapps()
+    r = CliRunner().invoke(app, ["eval-pointing", "--checkpoint", str(out), "--data", str(tmp_path / "g"),
+                                 "--head", "--out", str(tmp_path / "p.json")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "p.json").read_text())
+    n = len((tmp_path / "g" / "data.jsonl").read_text().splitlines())
+    assert res["all"]["n"] == n and res["all"]["parsed"] == n  # a head always answers
+    assert 0 <= res["all"]["same_token"] <= n
+    for row in res.get("results", []):
+        assert parse_point(row["answer"]) is not None
+    r = CliRunner().invoke(app, ["eval-pointing", "--checkpoint", str(fixed_checkpoint), "--data",
+                                 str(tmp_path / "g"), "--head"])
+    assert r.exit_code == 2 and "no pointer head" in r.output

@@ -142,3 +142,22 @@ def test_non_finite_step_is_skipped_not_fatal(shard_sets, tmp_path):
 
     sd = load_checkpoint(out.checkpoint, with_world_model=True).model.state_dict()
     assert all(torch.isfinite(v).all() for v in sd.values())
+
+
+def test_pointer_loss_joins_the_joint_loss_and_its_head_is_saved(run, shard_sets, vlm_dir, tmp_path):
+    from services.policy.model import load_checkpoint
+
+    over = {"optim.steps": 2, "vlm.path": str(vlm_dir), "vlm.batch_size": 4, "vlm.point_loss_weight": 0.5,
+            "model.overrides": {"backbone": {"point_head_dim": 16}}}
+    result = train(base_config(tmp_path / "pt", {"a": shard_sets["a"]}, **over))
+    r = read_metrics(result.run_dir)[-1]
+    assert r["loss/point"] > 0
+    assert r["loss"] == pytest.approx(r["loss/cfm"] + r["loss/wm"] + 0.05 * r["loss/vlm"] + 0.5 * r["loss/point"], rel=1e-5)
+    served = load_checkpoint(result.checkpoint)
+    assert served.config.backbone.point_head_dim == 16 and served.model.backbone.point_head is not None
+    # a policy without the head can start a run that adds one (the head starts fresh)
+    assert load_checkpoint(run[0].checkpoint).model.backbone.point_head is None
+    again = train(base_config(tmp_path / "pt2", {"a": shard_sets["a"]}, **{**over, "init.checkpoint": str(run[0].checkpoint)}))
+    assert read_metrics(again.run_dir)[-1]["loss/point"] > 0
+    with pytest.raises(ConfigError, match="needs a pointer head"):
+        train(base_config(tmp_path / "pt3", {"a": shard_sets["a"]}, **{**over, "model.overrides": {}}))

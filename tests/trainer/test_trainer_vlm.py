@@ -89,3 +89,66 @@ def test_fit_image_size_keeps_aspect_within_budget():
     assert h % 16 == 0 and w % 16 == 0 and h * w <= 64 * 64 and w > h
     assert fit_image_size(10, 10, 4096, 16) == (16, 16)
     assert np.isclose(fit_image_size(384, 384, 384 * 384, 32), (384, 384)).all()
+
+
+# ---------------------------------------------------------------------- pointer head
+def _one_block_record(d, cell_rc, size=64, cells=4):
+    """An image with one bright block inside merged cell (row, col) and a point answer at its centre."""
+    import cv2
+
+    d.mkdir(parents=True, exist_ok=True)
+    img = np.full((size, size, 3), 120, np.uint8)
+    c = size // cells
+    r0, c0 = cell_rc[0] * c + 5, cell_rc[1] * c + 5
+    img[r0:r0 + 6, c0:c0 + 6] = 255
+    cv2.imwrite(str(d / "b.png"), img)
+    x, y = round((c0 + 3) / size * 1000), round((r0 + 3) / size * 1000)
+    return {"images": ["b.png"], "texts": [{"user": "What is this?", "assistant": "A block."},
+                                           {"user": "Point to the block.", "assistant": f"({x}, {y})"}]}
+
+
+def test_point_answers_target_the_image_token_that_holds_the_point(encoder, tmp_path, tiny_cfg):
+    rec = _one_block_record(tmp_path, (2, 1))  # 64x64, patch 8, 2x2 merge: a 4x4 token grid
+    item = encoder.encode(str(tmp_path), rec)
+    assert item["points"].shape == (1, 2)
+    q, tgt = (int(v) for v in item["points"][0])
+    assert tgt == 2 * 4 + 1
+    labels = item["labels"]
+    assert labels[q] == -100 and labels[q + 1] != -100  # the query is the state that starts the answer
+    # the target token's four patches are the only ones with the bright block in them
+    pix = item["pixel_values"].reshape(16, 4, -1)
+    bright = pix.max(axis=(1, 2))
+    assert int(np.argmax(bright)) == tgt and (np.sort(bright)[-2] < bright[tgt] - 0.5)
+    batch = collate_vlm([item, encoder.encode(str(tmp_path), {"texts": [{"user": "hi", "assistant": "(5, 5)"}]}), item],
+                        tiny_cfg.backbone.pad_token_id)
+    # text-only answers that look like points give no target; rows name their sample
+    assert batch["point_index"].tolist() == [[0, q, tgt], [2, q, tgt]]
+
+
+def test_pointer_head_learns_which_token_holds_the_named_point(encoder, tmp_path, tiny_cfg):
+    """A few dozen steps on blocks in random cells: the pointer loss falls far below chance (log 16)."""
+    from services.policy.model import EgoSteerConfig, build_model
+
+    d = tiny_cfg.to_dict()
+    d["backbone"]["point_head_dim"] = 32
+    cfg = EgoSteerConfig.from_dict(d)
+    model = build_model(cfg, seed=0).train()
+    assert model.backbone.point_head is not None
+    rng = np.random.default_rng(0)
+    items = []
+    for k in range(8):
+        rc = (int(rng.integers(4)), int(rng.integers(4)))
+        items.append(encoder.encode(str(tmp_path / str(k)), _one_block_record(tmp_path / str(k), rc)))
+    batch = collate_vlm(items, cfg.backbone.pad_token_id)
+    opt = torch.optim.AdamW(model.backbone.parameters(), lr=3e-3)
+    first = None
+    for _ in range(60):
+        text, point = model.vlm_losses(batch)
+        first = float(point.detach()) if first is None else first
+        opt.zero_grad()
+        point.backward()
+        opt.step()
+    assert first > 2.0 and float(point.detach()) < 0.5 * first
+    # without a head the same batch gives the text loss only
+    plain = build_model(tiny_cfg, seed=0)
+    assert plain.backbone.point_head is None and plain.vlm_losses(batch)[1] is None

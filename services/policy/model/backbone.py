@@ -69,6 +69,7 @@ class EgoSteerBackbone(nn.Module):
         self.proprio_mask_token = nn.Parameter(torch.empty(b.hidden_size))
         if self.proprio_mask_token.device.type != "meta":
             nn.init.normal_(self.proprio_mask_token, std=0.02)
+        self.point_head = PointerHead(b.hidden_size, b.point_head_dim) if b.point_head_dim > 0 else None
         i = config.inputs
         self.grid_thw = (
             i.history_frames // b.temporal_patch_size,
@@ -190,9 +191,27 @@ class EgoSteerBackbone(nn.Module):
         image_grid_thw: torch.Tensor | None = None,
         mm_token_type_ids: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Autoregressive next-token loss on VLM co-training samples (labels -100 where ignored).
+        """Autoregressive next-token loss on VLM co-training samples (labels -100 where ignored)."""
+        return self.vlm_losses(input_ids, attention_mask, labels, pixel_values, image_grid_thw, mm_token_type_ids)[0]
+
+    def vlm_losses(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor,
+        labels: torch.Tensor,
+        pixel_values: torch.Tensor | None = None,
+        image_grid_thw: torch.Tensor | None = None,
+        mm_token_type_ids: torch.Tensor | None = None,
+        point_index: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(next-token loss, pointer loss or None) from one pass over VLM co-training samples.
 
         These are plain Qwen3-VL conversations (single images), so Qwen3VLModel's own forward runs.
+        ``point_index`` (N, 3) rows ``(sample, query position, image token)`` come from answers that are
+        points (:class:`~services.trainer.vlm.VLMEncoder`); the pointer loss is the cross-entropy of the
+        head's choice among that sample's image tokens. Why a head as well as the text answer: decoding
+        "(x, y)" digit by digit is a hard way for a tower trained from scratch to learn *where*; picking
+        the token is the same attention the action expert does, with a dense gradient into the tokens.
         """
         out = self.qwen(
             input_ids=input_ids,
@@ -203,8 +222,46 @@ class EgoSteerBackbone(nn.Module):
             use_cache=False,
         )
         self.qwen.rope_deltas = None
-        logits = self.vlm_logits(out.last_hidden_state[:, :-1]).float()
-        return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1), ignore_index=-100)
+        h = out.last_hidden_state
+        logits = self.vlm_logits(h[:, :-1]).float()
+        text = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1), ignore_index=-100)
+        if self.point_head is None or point_index is None or point_index.numel() == 0:
+            return text, None
+        scores, targets = self.point_scores(h, input_ids, point_index)
+        if not bool((targets >= 0).any()):
+            return text, None
+        return text, F.cross_entropy(scores, targets, ignore_index=-1)
+
+    def point_scores(self, hidden: torch.Tensor, input_ids: torch.Tensor,
+                     point_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, T) head scores over each query's sample's image tokens (-inf past its count), (N,) targets."""
+        if self.point_head is None:
+            raise ValueError("this backbone has no pointer head (backbone.point_head_dim is 0)")
+        is_img = input_ids == self.config.backbone.image_token_id
+        counts = is_img.sum(1)
+        T = int(counts.max())
+        # (B, T) positions of each sample's image tokens, padded with 0
+        order = torch.argsort((~is_img).to(torch.int8), dim=1, stable=True)[:, :T]
+        valid = torch.arange(T, device=input_ids.device)[None] < counts[:, None]
+        s, q, tgt = point_index.unbind(1)
+        keys = hidden[s[:, None], order[s]]  # (N, T, D)
+        scores = self.point_head(hidden[s, q], keys).float()
+        scores = scores.masked_fill(~valid[s], float("-inf"))
+        return scores, torch.where(tgt < counts[s], tgt, torch.full_like(tgt, -1))
+
+
+class PointerHead(nn.Module):
+    """Scaled dot product of a projected query state and projected image-token states."""
+
+    def __init__(self, hidden: int, dim: int) -> None:
+        super().__init__()
+        self.query = nn.Linear(hidden, dim)
+        self.key = nn.Linear(hidden, dim)
+        self.scale = dim**-0.5
+
+    def forward(self, query: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+        """query (N, D), keys (N, T, D) -> scores (N, T)."""
+        return torch.einsum("nd,ntd->nt", self.query(query), self.key(keys)) * self.scale
 
 
 # ---------------------------------------------------------------------- pretrained weights

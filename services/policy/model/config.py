@@ -96,6 +96,10 @@ class BackboneConfig:
     proprio_token_id: int = 151669  # added to Qwen's tokenizer (first free id) when loading it
     # proprio history encoder: 2-layer MLP, each frame masked by a learned token with this p
     proprio_mask_p: float = 0.75
+    # >0: a pointer head of this width (query: the hidden state where an answer starts; keys: the image
+    # tokens), trained on the co-training data's point answers (backbone.vlm_losses). Training only;
+    # 0 (the default) builds no head, so released and older checkpoints load unchanged.
+    point_head_dim: int = 0
     attn_implementation: str = "sdpa"
 
     def qwen_config(self) -> Any:

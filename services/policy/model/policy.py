@@ -159,6 +159,15 @@ class EgoSteerPolicy(nn.Module):
             batch.get("pixel_values"), batch.get("image_grid_thw"), batch.get("mm_token_type_ids"),
         )
 
+    def vlm_losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(next-token loss, pointer loss or None: no head or no point answers) of one co-training batch;
+        the batch may carry ``point_index`` (see :meth:`EgoSteerBackbone.vlm_losses`)."""
+        return self.backbone.vlm_losses(
+            batch["input_ids"], batch["attention_mask"], batch["labels"],
+            batch.get("pixel_values"), batch.get("image_grid_thw"), batch.get("mm_token_type_ids"),
+            batch.get("point_index"),
+        )
+
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def sample_actions(
