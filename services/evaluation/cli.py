@@ -191,13 +191,15 @@ def eval_pointing_command(
     console.print(f"| task | records | parsed | mean error | hits (<= {r:.0f}) | constant point: error, hits |")
     console.print("|---|---|---|---|---|---|")
     if head:
-        console.print("(pointer head: the centre of the token it picks; 'parsed' counts picks of the true token)")
+        console.print("(pointer head: the centre of the token it picks; 'parsed' counts picks of the true token, "
+                      "and the constant point's token is the third baseline number)")
     for name, b in [*res["per_task"].items(), ("all", res["all"])]:
         err = f"{b['mean_error']:.0f}" if b["mean_error"] is not None else "-"
+        base = f"{b['baseline_mean_error']:.0f}, {b['baseline_hits']}"
         if head:
             b = {**b, "parsed": b.get("same_token", 0)}
-        console.print(f"| {name} | {b['n']} | {b['parsed']} | {err} | {b['hits']} | "
-                      f"{b['baseline_mean_error']:.0f}, {b['baseline_hits']} |")
+            base += f", {b.get('baseline_same_token', 0)}"
+        console.print(f"| {name} | {b['n']} | {b['parsed']} | {err} | {b['hits']} | {base} |")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=1))

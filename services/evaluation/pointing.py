@@ -125,6 +125,10 @@ def evaluate_pointing(checkpoint: Path | str, data_dir: Path | str, limit: int |
         results.append(res)
         if progress is not None:
             progress(res)
+    if head:  # the constant point's token, for the same-token count of the baseline
+        means = {t: np.mean([r["truth"] for r in results if r["task"] == t], 0) for t in {r["task"] for r in results}}
+        for r in results:
+            r["baseline_same_token"] = pointer.cell(tuple(means[r["task"]])) == pointer.cell(r["truth"])
     return summarize(results)
 
 
@@ -143,11 +147,14 @@ def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
         err = np.array([np.hypot(*(np.array(r["point"], float) - r["truth"])) for r in parsed])
         base = np.array([np.hypot(*(np.array(r["truth"], float) - task_mean[r["task"]])) for r in rs])
         same = [r["same_token"] for r in rs if "same_token" in r]
+        base_same = [r["baseline_same_token"] for r in rs if "baseline_same_token" in r]
         return {"n": len(rs), "parsed": len(parsed), **({"same_token": int(sum(same))} if same else {}),
+                **({"baseline_same_token": int(sum(base_same))} if base_same else {}),
                 "mean_error": float(err.mean()) if len(err) else None,
                 "median_error": float(np.median(err)) if len(err) else None,
                 "hits": int((err <= HIT_RADIUS).sum()),
                 "baseline_mean_error": float(base.mean()), "baseline_hits": int((base <= HIT_RADIUS).sum())}
 
+    rows = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in r.items()} for r in results]
     return {"all": block(results), "per_task": {t: block(rs) for t, rs in sorted(by_task.items())},
-            "hit_radius": HIT_RADIUS}
+            "hit_radius": HIT_RADIUS, "results": rows}

@@ -104,9 +104,10 @@ def test_probe_with_a_pointer_head_is_scored_by_eval_pointing_head(fixed_checkpo
     res = json.loads((tmp_path / "p.json").read_text())
     n = len((tmp_path / "g" / "data.jsonl").read_text().splitlines())
     assert res["all"]["n"] == n and res["all"]["parsed"] == n  # a head always answers
-    assert 0 <= res["all"]["same_token"] <= n
-    for row in res.get("results", []):
-        assert parse_point(row["answer"]) is not None
+    assert 0 <= res["all"]["same_token"] <= n and 0 <= res["all"]["baseline_same_token"] <= n
+    assert len(res["results"]) == n
+    for row in res["results"]:
+        assert parse_point(row["answer"]) is not None and tuple(row["point"]) == parse_point(row["answer"])
     r = CliRunner().invoke(app, ["eval-pointing", "--checkpoint", str(fixed_checkpoint), "--data",
                                  str(tmp_path / "g"), "--head"])
     assert r.exit_code == 2 and "no pointer head" in r.output
