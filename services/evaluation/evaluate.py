@@ -102,6 +102,21 @@ def _lookalikes(priv: dict[str, Any]) -> list[str]:
     return out
 
 
+def palm_to_target(world: Any, task: Any) -> float | None:
+    """Distance (m) from the instructed hand's palm to the task's target body, or None (no single target).
+
+    Its minimum over a trial tells a failure to reach the named object (grounding) apart from a reach
+    that did not become a grasp, a press or a lift (control): the end-of-trial progress cannot.
+    """
+    if world is None or task is None:
+        return None
+    target = task.roles().get("target")
+    if not isinstance(target, str):
+        return None
+    sides = ("left", "right") if task.hand not in ("left", "right") else (task.hand,)
+    return min(float(np.linalg.norm(world.palm(s) - world.pos(target))) for s in sides)
+
+
 def right_object(priv0: dict[str, Any], priv1: dict[str, Any]) -> tuple[bool | None, list[str]]:
     looks = _lookalikes(priv0)
     if not looks:
@@ -211,6 +226,9 @@ class Evaluator:
             if "priv0" not in state:
                 state["priv0"] = stack.sim.privileged()
             smooth.on_tick(stack.arbiter, out)
+            d = palm_to_target(stack.sim.world, stack.sim.task)
+            if d is not None:
+                state["closest"] = min(d, state.get("closest", d))
 
         try:
             # The instruction is known only after reset: peek it with a cheap reset of the same seed.
@@ -245,7 +263,8 @@ class Evaluator:
                           instruction=instr, instruction_kind=kind, right_object=ro, wrong_objects_moved=moved,
                           interventions=len(res.interventions), wall_s=time.perf_counter() - t0,
                           extra={"executor": res.status.get("arbiter", {}).get("executor", {}),
-                                 "execution": smooth.summary()})
+                                 "execution": smooth.summary(),
+                                 **({"closest_approach_m": state["closest"]} if "closest" in state else {})})
         except Exception as e:  # noqa: BLE001 - a crashed trial is a failed trial with its reason
             trial = Trial(task=task, category=category, seed=seed, success=False, progress=0.0, time_to_success_s=None,
                           reason="error", instruction=self._instruction, instruction_kind=kind,

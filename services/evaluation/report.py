@@ -51,6 +51,9 @@ def summarize(trials: list[Trial]) -> dict[str, Any]:
             "right_object_rate": _mean([float(x) for x in steer]) if steer else None,
             "right_object_scored": len(steer),  # successes whose scene had a look-alike
             "errors": sum(t.reason == "error" for t in ts),
+            # the instructed palm's closest approach to the target over the trial (tasks with one target)
+            "closest_approach_m": _mean(reach) if (reach := [t.extra["closest_approach_m"] for t in ts
+                                                             if "closest_approach_m" in t.extra]) else None,
         }
 
     tasks = {name: {"category": ts[0].category, **block(ts)} for name, ts in sorted(by_task.items())}
@@ -102,11 +105,13 @@ def _steer(r: dict[str, Any]) -> str:
 
 
 def markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
-    lines = [f"### {title}", "", "| task | category | success | avg progress | time to success (s) | right object | errors |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [f"### {title}", "", "| task | category | success | avg progress | closest reach (cm) | time to success (s) "
+             "| right object | errors |", "|---|---|---|---|---|---|---|---|"]
     for name, r in summary["tasks"].items():
+        reach = r.get("closest_approach_m")
         lines.append(f"| `{name}` | {r['category']} | {r['successes']}/{r['trials']} ({_pct(r['success_rate'])}) | "
-                     f"{_pct(r['avg_progress'])} | {_num(r['time_to_success_s'])} | {_steer(r)} | {r['errors']} |")
+                     f"{_pct(r['avg_progress'])} | {_num(None if reach is None else 100 * reach)} | "
+                     f"{_num(r['time_to_success_s'])} | {_steer(r)} | {r['errors']} |")
     lines += ["", "| category | success | avg progress |", "|---|---|---|"]
     for c, r in summary["categories"].items():
         lines.append(f"| {c} | {_pct(r['success_rate'])} ({r['successes']}/{r['trials']}) | {_pct(r['avg_progress'])} |")

@@ -15,11 +15,17 @@ def test_counts_are_reproducible(fixed_checkpoint):
     runs = []
     for _ in range(2):
         trials, summary = Evaluator(fixed_checkpoint, cfg).run()
-        runs.append([(t.task, t.seed, t.success, round(t.progress, 6), t.reason, t.instruction) for t in trials])
+        runs.append([(t.task, t.seed, t.success, round(t.progress, 6), t.reason, t.instruction,
+                      round(t.extra["closest_approach_m"], 6)) for t in trials])
         executor = trials[0].extra["executor"]
         assert executor["chunks"] > 0 and executor["idle_ticks"] == 0, "RTC at delay 4: no execution pauses"
     assert runs[0] == runs[1]
     assert summary["tasks"]["press_button"]["trials"] == 2
+    # the palm starts away from the named button and never ends up inside the table's extent
+    reach = [r[-1] for r in runs[0]]
+    assert all(0.0 <= d < 1.0 for d in reach)
+    assert summary["tasks"]["press_button"]["closest_approach_m"] == pytest.approx(sum(reach) / 2, abs=1e-6)
+    assert "closest reach (cm)" in markdown(summary)
 
 
 def test_refusals_before_any_trial(fixed_checkpoint, tmp_path):
