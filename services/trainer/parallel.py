@@ -229,7 +229,7 @@ def parallelize(model: nn.Module, info: DistInfo, mesh: Any, *, precision: torch
         fully_shard(model, mesh=mesh, mp_policy=mp)
         for layer, h in text_hooks:  # after fully_shard: runs after FSDP's post-forward hook
             layer.register_forward_hook(h, with_kwargs=True)
-        for method in ("compute_loss", "vlm_loss", "vlm_losses", "encode"):
+        for method in ("compute_loss", "vlm_losses", "encode"):  # vlm_loss goes through vlm_losses
             register_fsdp_forward_method(model, method)
     return model
 

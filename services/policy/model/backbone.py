@@ -182,18 +182,6 @@ class EgoSteerBackbone(nn.Module):
             hidden_states=out.last_hidden_state if return_hidden else None,
         )
 
-    def vlm_loss(
-        self,
-        input_ids: torch.Tensor,
-        attention_mask: torch.Tensor,
-        labels: torch.Tensor,
-        pixel_values: torch.Tensor | None = None,
-        image_grid_thw: torch.Tensor | None = None,
-        mm_token_type_ids: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Autoregressive next-token loss on VLM co-training samples (labels -100 where ignored)."""
-        return self.vlm_losses(input_ids, attention_mask, labels, pixel_values, image_grid_thw, mm_token_type_ids)[0]
-
     def vlm_losses(
         self,
         input_ids: torch.Tensor,
@@ -206,6 +194,7 @@ class EgoSteerBackbone(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(next-token loss, pointer loss or None) from one pass over VLM co-training samples.
 
+        The next-token loss is autoregressive over the answers (labels -100 where ignored).
         These are plain Qwen3-VL conversations (single images), so Qwen3VLModel's own forward runs.
         ``point_index`` (N, 3) rows ``(sample, query position, image token)`` come from answers that are
         points (:class:`~services.trainer.vlm.VLMEncoder`); the pointer loss is the cross-entropy of the

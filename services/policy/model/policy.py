@@ -154,10 +154,7 @@ class EgoSteerPolicy(nn.Module):
         """Next-token loss on a VLM co-training batch (``input_ids``, ``attention_mask``, ``labels``,
         optional ``pixel_values``, ``image_grid_thw``, ``mm_token_type_ids``); weight it by
         ``config.vlm_loss_weight`` (0.05)."""
-        return self.backbone.vlm_loss(
-            batch["input_ids"], batch["attention_mask"], batch["labels"],
-            batch.get("pixel_values"), batch.get("image_grid_thw"), batch.get("mm_token_type_ids"),
-        )
+        return self.vlm_losses(batch)[0]
 
     def vlm_losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(next-token loss, pointer loss or None: no head or no point answers) of one co-training batch;
