@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.points import parse_point
+from shared.points import cell_centre, format_point, parse_point, point_cell
 
 #: A point "hits" when it is this close to the truth (5 % of the image side on the [0, 1000] scale: ~6 px at 128x96).
 HIT_RADIUS = 50.0
@@ -68,8 +68,6 @@ class Pointer:
 
     def cell(self, xy: tuple[float, float], image_hw: tuple[int, int] | None = None) -> int:
         """The merged image token that holds a [0, 1000] point, at the model's image size."""
-        from shared.points import point_cell
-
         b, i = self.config.backbone, self.config.inputs
         h, w = image_hw or (i.image_height, i.image_width)
         unit = b.patch_size * b.spatial_merge_size
@@ -80,7 +78,6 @@ class Pointer:
         import torch
 
         from services.trainer.vlm import collate_vlm
-        from shared.points import cell_centre, format_point
 
         bb, b = self.model.backbone, self.config.backbone
         if bb.point_head is None:
