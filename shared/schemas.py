@@ -197,6 +197,9 @@ class ActionChunk(Message):
     model_id: str = Field("", max_length=128)
     obs_stamp_ns: int = Field(0, ge=0)
     timing: StageTiming = Field(default_factory=StageTiming)
+    #: where the policy's pointer put the instructed hand's act point, normalised head-camera (u, v)
+    #: in [0, 1] (x right, y down); None for checkpoints without one (``act_point``)
+    point: tuple[float, float] | None = None
 
     @model_validator(mode="after")
     def _shapes(self) -> "ActionChunk":

@@ -117,6 +117,26 @@ def palm_to_target(world: Any, task: Any) -> float | None:
     return min(float(np.linalg.norm(world.palm(s) - world.pos(target))) for s in sides)
 
 
+def pointer_error_px(sim: Any, point: Sequence[float]) -> float | None:
+    """Head-image distance (px) from the policy's act point (normalised (u, v), from its chunk) to where the
+    instructed hand should act now (``Simulator.act_point``), or None when that point is off the image.
+
+    Measured when the chunk arrives, a few control steps after its frame: close enough for a point
+    that moves only once the object is held.
+    """
+    from services.policy.model.preprocess import act_point_uv
+
+    p = sim.act_point()
+    if p is None:
+        return None
+    K, T = sim.camera_calibration("head")
+    w, h = sim.image_size or (128, 96)
+    uv, ok = act_point_uv(p, T, K, (h, w))
+    if not ok:
+        return None
+    return float(np.hypot((point[0] - uv[0]) * w, (point[1] - uv[1]) * h))
+
+
 def right_object(priv0: dict[str, Any], priv1: dict[str, Any]) -> tuple[bool | None, list[str]]:
     looks = _lookalikes(priv0)
     if not looks:
@@ -229,6 +249,12 @@ class Evaluator:
             d = palm_to_target(stack.sim.world, stack.sim.task)
             if d is not None:
                 state["closest"] = min(d, state.get("closest", d))
+            chunk = self.driver.last_chunk
+            if chunk is not None and chunk.point is not None and chunk.chunk_id != state.get("chunk_id"):
+                state["chunk_id"] = chunk.chunk_id
+                err = pointer_error_px(stack.sim, chunk.point)
+                if err is not None:
+                    state.setdefault("pointer", []).append(err)
 
         try:
             # The instruction is known only after reset: peek it with a cheap reset of the same seed.
@@ -264,7 +290,10 @@ class Evaluator:
                           interventions=len(res.interventions), wall_s=time.perf_counter() - t0,
                           extra={"executor": res.status.get("arbiter", {}).get("executor", {}),
                                  "execution": smooth.summary(),
-                                 **({"closest_approach_m": state["closest"]} if "closest" in state else {})})
+                                 **({"closest_approach_m": state["closest"]} if "closest" in state else {}),
+                                 **({"pointer_error_px": float(np.mean(state["pointer"])),
+                                     "pointer_within_16px": float(np.mean(np.asarray(state["pointer"]) <= 16.0))}
+                                    if state.get("pointer") else {})})
         except Exception as e:  # noqa: BLE001 - a crashed trial is a failed trial with its reason
             trial = Trial(task=task, category=category, seed=seed, success=False, progress=0.0, time_to_success_s=None,
                           reason="error", instruction=self._instruction, instruction_kind=kind,

@@ -54,6 +54,11 @@ def summarize(trials: list[Trial]) -> dict[str, Any]:
             # the instructed palm's closest approach to the target over the trial (tasks with one target)
             "closest_approach_m": _mean(reach) if (reach := [t.extra["closest_approach_m"] for t in ts
                                                              if "closest_approach_m" in t.extra]) else None,
+            # checkpoints with an act point: its distance (head image px) from the true one, per trial mean
+            "pointer_error_px": _mean(pe) if (pe := [t.extra["pointer_error_px"] for t in ts
+                                                     if "pointer_error_px" in t.extra]) else None,
+            "pointer_within_16px": _mean(pw) if (pw := [t.extra["pointer_within_16px"] for t in ts
+                                                        if "pointer_within_16px" in t.extra]) else None,
         }
 
     tasks = {name: {"category": ts[0].category, **block(ts)} for name, ts in sorted(by_task.items())}
@@ -112,6 +117,10 @@ def markdown(summary: dict[str, Any], title: str = "Evaluation") -> str:
         lines.append(f"| `{name}` | {r['category']} | {r['successes']}/{r['trials']} ({_pct(r['success_rate'])}) | "
                      f"{_pct(r['avg_progress'])} | {_num(None if reach is None else 100 * reach)} | "
                      f"{_num(r['time_to_success_s'])} | {_steer(r)} | {r['errors']} |")
+    if any(r.get("pointer_error_px") is not None for r in summary["tasks"].values()):
+        lines += ["", "| task | act point error (px) | chunks within 16 px |", "|---|---|---|"]
+        for name, r in summary["tasks"].items():
+            lines.append(f"| `{name}` | {_num(r.get('pointer_error_px'))} | {_pct(r.get('pointer_within_16px'))} |")
     lines += ["", "| category | success | avg progress |", "|---|---|---|"]
     for c, r in summary["categories"].items():
         lines.append(f"| {c} | {_pct(r['success_rate'])} ({r['successes']}/{r['trials']}) | {_pct(r['avg_progress'])} |")

@@ -397,6 +397,7 @@ class PolicyRuntime:
             model_id=self.model_id[:128],
             obs_stamp_ns=stamp,
             timing=StageTiming(**timing),
+            point=tuple(float(x) for x in out.point[0].tolist()) if out.point is not None else None,
         )
 
     # ------------------------------------------------------------------ status

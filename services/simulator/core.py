@@ -336,6 +336,13 @@ class Simulator:
         })
         return info
 
+    def act_point(self) -> np.ndarray | None:
+        """World point where the instructed hand should act now (see :func:`grounding.act_point`)."""
+        from services.simulator.grounding import act_point
+
+        _, _, task, world = self._require()
+        return act_point(task, world)
+
     def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(position, quaternion wxyz) of a body in the world."""
         _, _, _, world = self._require()

@@ -28,6 +28,19 @@ CONTACT_KEYS: tuple[str, ...] = ("handle_pos", "press_point", "lid_edge")
 OCCLUSION_MARGIN = 0.03
 
 
+def act_point(task: Any, world: Any) -> np.ndarray | None:
+    """World point where the named hand should act now: the goal's contact point (handle, button, lid edge)
+    or the target's centre; None for tasks without a single target. The same choice as the first
+    question of :func:`scene_questions`, read from the live task so a recorder can log it every frame.
+    """
+    goal = task.goal(world) or {}
+    contact = next((goal[k] for k in CONTACT_KEYS if k in goal), None)
+    if contact is not None:
+        return np.asarray(contact, dtype=np.float64)
+    target = task.roles().get("target")
+    return world.pos(target) if isinstance(target, str) else None
+
+
 def project(p_world: Sequence[float], K: np.ndarray, T_c_w: np.ndarray, width: int, height: int,
             depth: np.ndarray | None = None, extent: float = 0.0) -> tuple[int, int] | None:
     """Pixel of a world point on the [0, 1000] scale, or None if behind the camera, off the image or occluded.

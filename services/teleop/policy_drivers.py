@@ -88,6 +88,7 @@ class RuntimePolicy(_Delayed):
         self._now = 0.0
         runtime.clock = lambda: self._now  # frame ages are judged on simulated time
         self.instruction = instruction
+        self.last_chunk: Any = None  # the latest chunk inferred (evaluation diagnostics read its point)
 
     def set_instruction(self, text: str) -> None:
         if self.instruction is None:
@@ -106,10 +107,13 @@ class RuntimePolicy(_Delayed):
         try:
             ir = InferenceRequest(robot_id=self.runtime.robot_id, step=req.step, state=state, delay=req.delay,
                                   prefix=req.prefix if req.delay else np.zeros((0, 48)), instruction=self.instruction)
-            self._push(req.step, self.runtime.infer(ir))
+            chunk = self.runtime.infer(ir)
+            self.last_chunk = chunk
+            self._push(req.step, chunk)
         except RequestError as e:
             self.counts[f"refused_{e.cause}"] += 1
 
     def reset(self, seed: int | None = None) -> None:
         super().reset()
+        self.last_chunk = None
         self.runtime.reset(seed)

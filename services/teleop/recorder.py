@@ -20,6 +20,9 @@ member                  content
 ``intervention.npy``    (T,) bool: the frame belongs to a human-intervention segment
 ``mode.npy``            (T,) uint8: 0 idle, 1 teleop, 2 policy, 3 intervention
 ``robot.json``          task, seed, driver, success, reason, intervention segments, counters
+``act_point.npy``       (T, 3) float32 world point where the instructed hand should act at each frame
+                        (``Simulator.act_point``: handle, button, lid edge or the target's centre;
+                        NaN rows where the task has no single target): the policy's pointer label
 ======================  ========================================================================
 
 ``meta.json`` carries the success flag too (``quality.success``), so a reader that knows only the
@@ -81,6 +84,7 @@ class RobotEpisode:
     intervention: np.ndarray
     mode: np.ndarray
     robot: dict[str, Any] = field(default_factory=dict)
+    act_point: np.ndarray | None = None
 
     @property
     def key(self) -> str:
@@ -106,6 +110,8 @@ class RobotEpisode:
         out["intervention.npy"] = _npy(np.asarray(self.intervention, bool))
         out["mode.npy"] = _npy(np.asarray(self.mode, np.uint8))
         out["robot.json"] = json.dumps(self.robot, default=_jsonable).encode()
+        if self.act_point is not None:
+            out["act_point.npy"] = _npy(np.asarray(self.act_point, np.float32))
         return out
 
     @classmethod
@@ -130,6 +136,7 @@ class RobotEpisode:
             intervention=npy("intervention.npy"),
             mode=npy("mode.npy"),
             robot=json.loads(members["robot.json"]) if "robot.json" in members else {},
+            act_point=npy("act_point.npy"),
         )
 
 
@@ -167,7 +174,7 @@ class EpisodeRecorder:
     def begin_meta(self, meta: dict[str, Any]) -> None:
         """Start an attempt from its metadata (task, seed, driver, instruction(s), K per camera, image_size)."""
         self._rows = {k: [] for k in ("t", "head_rgb", "chest_rgb", "head_depth", "chest_depth", "head_T", "chest_T",
-                                      "state", "command", "q", "qd", "qt", "intervention", "mode")}
+                                      "state", "command", "q", "qd", "qt", "intervention", "mode", "act_point")}
         self._meta = dict(meta)
 
     def add(self, stack: Any, t: float, frames: dict[str, Any] | None, view: Any, cmd: np.ndarray, out: Any) -> None:
@@ -179,14 +186,16 @@ class EpisodeRecorder:
             f = frames.get(cam)
             cams[cam] = (f.rgb, f.depth, f.T_c_w) if f is not None else (None, None, sim.camera_calibration(cam)[1])
         js = sim.joint_state()
+        point = sim.act_point() if hasattr(sim, "act_point") else None
         self.add_row(int(round(t * 1e9)), cams, sim.hand_state(),
                      change_frame(view.command_state, invert_transform(stack.T_c_w)), js.position, js.velocity, cmd,
-                     bool(out.intervention), getattr(out.mode, "value", str(out.mode)))
+                     bool(out.intervention), getattr(out.mode, "value", str(out.mode)), act_point=point)
 
     def add_row(self, t_ns: int, cams: dict[str, tuple[Any, Any, np.ndarray]], state_world: np.ndarray,
                 command_world: np.ndarray, q: np.ndarray, qd: np.ndarray, q_target: np.ndarray, intervention: bool,
-                mode: str) -> None:
-        """One frame: ``cams[cam] = (rgb or None, depth or None, T_c_w)``; states in the world frame."""
+                mode: str, act_point: np.ndarray | None = None) -> None:
+        """One frame: ``cams[cam] = (rgb or None, depth or None, T_c_w)``; states in the world frame;
+        ``act_point`` the world point the hand should act at (None: unknown, recorded as NaN)."""
         r = self._rows
         r["t"].append(int(t_ns))
         for cam in ("head", "chest"):
@@ -201,6 +210,7 @@ class EpisodeRecorder:
         r["qt"].append(np.asarray(q_target, dtype=np.float64))
         r["intervention"].append(bool(intervention))
         r["mode"].append(MODE_CODES.get(mode, 0))
+        r["act_point"].append(np.full(3, np.nan) if act_point is None else np.asarray(act_point, dtype=np.float64))
 
     @property
     def frames(self) -> int:
@@ -253,6 +263,7 @@ class EpisodeRecorder:
             joint_position=np.stack(r["q"]), joint_velocity=np.stack(r["qd"]), joint_target=np.stack(r["qt"]),
             command=np.stack(r["command"]), intervention=np.asarray(r["intervention"], bool),
             mode=np.asarray(r["mode"], np.uint8), robot=robot_meta,
+            act_point=np.stack(r["act_point"]) if any(np.isfinite(p).all() for p in r["act_point"]) else None,
         )
         return self.last
 

@@ -18,7 +18,8 @@ A raw training sample at time t (the dict :class:`EgoSteerTransform` consumes):
 ``state_history`` world-frame states at those frames, ``T_cam_ref = T_c_w[t]`` (the transform puts
 states into the current camera frame and makes the chunk relative), ``actions = action[t:t+h]``
 (absolute; steps past the end repeat the last with ``action_mask`` False), the future frame
-``t+h-1`` and ``camera_motion = T_c_w[t] inv(T_c_w[t+h-1])`` for the world model, and ``delay``.
+``t+h-1`` and ``camera_motion = T_c_w[t] inv(T_c_w[t+h-1])`` for the world model, ``delay``, and the
+recorder's ``act_point[t]`` where the episode has ``act_point.npy`` (the policy's pointer label).
 Frames are resized here to the model resolution, with intrinsics rescaled to match, so the shuffle
 buffer holds model-sized images rather than raw video frames.
 """
@@ -219,6 +220,7 @@ class LoadedEpisode:
     K: dict[str, np.ndarray]  # cam -> (3, 3) or (T, 3, 3)
     T_c_w: dict[str, np.ndarray]  # cam -> (T, 4, 4); the head camera always
     anchors: np.ndarray  # (n,) int frame indices usable as t
+    act_point: np.ndarray | None = None  # (T, 3) world points the hand should act at (recorder), or None
     _resized: dict[tuple[str, int, int, int], np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -283,7 +285,12 @@ def load_episode(path: str, entry: EpisodeEntry, cameras: tuple[str, ...], segme
             if len(fr) != T:
                 raise SampleError("bad_video", f"{path}:{entry.key}: {name} has {len(fr)} frames, episode has {T}")
             frames[cam] = fr
-    return LoadedEpisode(ep, frames, K, Tcw, anchors)
+    act_point = None
+    if "act_point.npy" in members:
+        act_point = _load_npy(members["act_point.npy"]).astype(np.float64)
+        if act_point.shape != (T, 3):
+            raise SampleError("bad_episode", f"{path}:{entry.key}: act_point.npy is {act_point.shape}, want ({T}, 3)")
+    return LoadedEpisode(ep, frames, K, Tcw, anchors, act_point)
 
 
 # ---------------------------------------------------------------------- assembly
@@ -324,6 +331,8 @@ class SampleAssembler:
             "images": {}, "intrinsics": {}, "state_history": sh, "T_cam_ref": le.T_c_w[HEAD][t],
             "instruction": instr, "actions": actions, "action_mask": mask, "delay": np.int64(delay),
         }
+        if le.act_point is not None:
+            s["act_point"] = le.act_point[t]
         if self.with_future:
             s["future_images"], s["camera_motion"] = {}, {}
         h, w = self.hw

@@ -30,6 +30,8 @@ import torch
 from services.trainer.config import ConfigError, TrainConfig, load_config, validate_paths
 
 log = logging.getLogger("egosteer.trainer")
+#: compute_loss metrics logged as they come (window means): the act-point pointer's loss, accuracy, error
+EXTRA_METRICS = ("loss/act_point", "act_point/")
 
 
 @dataclass
@@ -117,10 +119,11 @@ def build_run_model(cfg: TrainConfig, model_cfg: Any, device: torch.device):
             state = {**{k: v for k, v in model.state_dict().items() if k.startswith("world_model.")},
                      **src.model.state_dict()}
         missing, unexpected = model.load_state_dict(state, strict=False)
-        fresh_head = [k for k in missing if k.startswith("backbone.point_head.")]
-        if fresh_head:  # a pointer head added for co-training starts from its initialisation
-            log.info("init checkpoint %s has no pointer head: it starts fresh", cfg.init.checkpoint)
-        if [k for k in missing if not k.startswith(("world_model.", "backbone.point_head."))] or unexpected:
+        fresh = ("backbone.point_head.", "action_expert.point_embed.")
+        for prefix in fresh:  # a pointer head or act-point embedding added now starts from its initialisation
+            if any(k.startswith(prefix) for k in missing):
+                log.info("init checkpoint %s has no %s: it starts fresh", cfg.init.checkpoint, prefix.rstrip("."))
+        if [k for k in missing if not k.startswith(("world_model.", *fresh))] or unexpected:
             raise ConfigError(f"init checkpoint {cfg.init.checkpoint} does not fit the model config "
                               f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
         del src
@@ -352,7 +355,8 @@ class Trainer:
             gc.freeze()  # the long-lived setup objects are never scanned again
             gc.disable()
         window = {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0, "flops_total": 0.0,
-                  "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0, "digests": [], "point": 0.0}
+                  "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0, "digests": [], "point": 0.0,
+                  "extra": {}}
         last: dict[str, Any] = {}
         last_ckpt = None
         try:
@@ -382,6 +386,9 @@ class Trainer:
                     window["sums"] += torch.tensor([
                         float(loss.detach()), float(out.cfm.detach()), float(out.wm.detach()) if out.wm is not None else 0.0,
                         float(l_vlm.detach()) if l_vlm is not None else 0.0, 1.0], dtype=torch.float64)
+                    for k, v in out.metrics.items():  # the policy's own pointer (act_point), when on
+                        if k.startswith(EXTRA_METRICS):
+                            window["extra"][k] = window["extra"].get(k, 0.0) + v
                     fm, ft = self.flops.batch_flops(item["batch"], item.get("vlm"), backbone_frozen=frozen)
                     window["flops"] += fm
                     window["flops_total"] += ft
@@ -410,7 +417,7 @@ class Trainer:
                     last = self._log(window, lrs, gnorm_f, frozen, all_reduce_mean)
                     window = {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0,
                               "flops_total": 0.0, "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0,
-                              "digests": [], "point": 0.0}
+                              "digests": [], "point": 0.0, "extra": {}}
                 self.sink.advance()
                 stop = self._stop_requested()
                 if self.step % cfg.checkpoint.every == 0 or self.step == o.steps or stop:
@@ -452,6 +459,8 @@ class Trainer:
             "backbone_frozen": frozen, "samples_seen": self.samples_seen, "nonfinite_steps": self.nonfinite_steps,
         }
         rec["data_wait_frac"] = rec["data_wait_s"] / dt
+        for k, v in w.get("extra", {}).items():  # this rank's mean over the window's micro-batches
+            rec[k] = v / max(w["steps"] * self.cfg.optim.grad_accum, 1)
         skipped = {**self.index_skipped}
         for k, v in self.feed.skipped().items():
             skipped[k] = skipped.get(k, 0) + v

@@ -53,6 +53,8 @@ def strategy_for(annotation: Any) -> st.SearchStrategy:
         return st.sampled_from(get_args(annotation))
     if origin is list:
         return st.lists(strategy_for(get_args(annotation)[0]), max_size=3)
+    if origin is tuple:
+        return st.tuples(*[strategy_for(a) for a in get_args(annotation)])
     if origin is dict:
         k, v = get_args(annotation)
         return st.dictionaries(st.text(min_size=1, max_size=8), strategy_for(v), max_size=3)

@@ -42,6 +42,30 @@ def test_episode_has_every_stream_at_30hz(recorded):
     assert not np.allclose(ep.episode.action[:-1], ep.episode.state[1:], atol=1e-3)
 
 
+def test_episode_records_where_the_hand_should_act(recorded):
+    """``act_point.npy``: the named button's press point every frame, on the head image (the pointer label)."""
+    from services.policy.model.preprocess import act_point_uv
+    from services.simulator.core import Simulator
+    from services.simulator.grounding import project
+
+    shards, eps = recorded
+    for seed, ep in enumerate(eps):
+        T = len(ep.episode)
+        assert ep.act_point.shape == (T, 3) and np.all(np.isfinite(ep.act_point))
+        with Simulator(image_size=(160, 120)) as sim:
+            sim.reset("press_button", seed)
+            press = np.asarray(sim.privileged()["goal"]["press_point"])
+        assert np.allclose(ep.act_point[0], press, atol=1e-5)
+        assert np.linalg.norm(ep.act_point[-1] - press) < 0.02, "a pressed button moves by its travel only"
+        K, Tcw = ep.episode.K, ep.episode.T_c_w[0]
+        uv, ok = act_point_uv(ep.act_point[0], Tcw, K, (120, 160))
+        assert ok
+        # the same pixel the grounding exporter labels, on its [0, 1000] scale
+        assert np.allclose(1000 * uv, project(ep.act_point[0], K, Tcw, 160, 120), atol=1.0)
+    back = read_robot_shard(shards[0])
+    assert np.allclose(back[0].act_point, eps[0].act_point, atol=1e-6)
+
+
 def test_recorded_actions_replayed_as_policy_chunks_redo_the_task(recorded):
     """What a perfect imitation of the recorded actions would do: drive the policy path with them.
 

@@ -6,6 +6,10 @@ flow timestep is embedded sinusoidally, passed through a two-layer MLP, and inje
 (DiT): every block starts as the identity. The timestep is *per token*, because with training-time
 RTC the committed prefix is clean (eta = 1) while the suffix is noisy. Expert tokens sit at MRoPE
 positions that continue after the backbone prompt (interleaved MRoPE, text-like t = h = w).
+
+With ``act_point.enabled`` the point where the hand should act (normalised head-camera coordinates,
+from the backbone's pointer) is Fourier-embedded and added to that conditioning, zero-initialised so
+a checkpoint trained without it starts out unchanged.
 """
 
 from __future__ import annotations
@@ -48,6 +52,23 @@ class DiTBlock(nn.Module):
         return x
 
 
+class PointEmbedding(nn.Module):
+    """(B, 2) normalised image point -> (B, D): Fourier features, then a two-layer MLP whose last layer
+    starts at zero (the conditioning it is added to is unchanged until training moves it)."""
+
+    def __init__(self, hidden: int, bands: int) -> None:
+        super().__init__()
+        self.bands = bands  # frequencies pi * 2^k, computed in forward (no buffer: checkpoints load on meta)
+        self.mlp = nn.Sequential(nn.Linear(2 + 4 * bands, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+
+    def forward(self, uv: torch.Tensor) -> torch.Tensor:
+        x = 2.0 * uv.float() - 1.0
+        freqs = torch.pi * 2.0 ** torch.arange(self.bands, device=x.device, dtype=torch.float32)
+        ang = x[..., None] * freqs  # (B, 2, bands)
+        feats = torch.cat([x, ang.sin().flatten(1), ang.cos().flatten(1)], dim=-1)
+        return self.mlp(feats.to(self.mlp[0].weight.dtype))
+
+
 class ActionExpert(nn.Module):
     def __init__(self, config: EgoSteerConfig, qwen_text_config) -> None:
         super().__init__()
@@ -66,6 +87,8 @@ class ActionExpert(nn.Module):
         self.final_modulation = nn.Sequential(nn.SiLU(), nn.Linear(D, 2 * D))
         self.action_out = nn.Linear(D, config.inputs.action_dim)
         self.rotary = ExpertRotary(qwen_text_config)
+        ap = config.act_point
+        self.point_embed = PointEmbedding(D, ap.fourier_bands) if ap.enabled else None
         self.init_weights()
 
     def init_weights(self) -> None:
@@ -88,15 +111,24 @@ class ActionExpert(nn.Module):
         nn.init.zeros_(self.final_modulation[-1].bias)
         nn.init.zeros_(self.action_out.weight)
         nn.init.zeros_(self.action_out.bias)
+        if self.point_embed is not None:
+            nn.init.zeros_(self.point_embed.mlp[-1].weight)
+            nn.init.zeros_(self.point_embed.mlp[-1].bias)
 
-    def forward(self, noisy_actions: torch.Tensor, eta: torch.Tensor, kv: BackboneOutput) -> torch.Tensor:
-        """Velocity (B, h, 48) for noisy actions (B, h, 48) at per-token times eta (B, h) in [0, 1]."""
+    def forward(self, noisy_actions: torch.Tensor, eta: torch.Tensor, kv: BackboneOutput,
+                point: torch.Tensor | None = None) -> torch.Tensor:
+        """Velocity (B, h, 48) for noisy actions (B, h, 48) at per-token times eta (B, h) in [0, 1];
+        ``point`` (B, 2): where the hand should act (required with ``act_point.enabled``)."""
         B, h, _ = noisy_actions.shape
         if kv.batch_size != B:
             raise ValueError(f"backbone batch {kv.batch_size} != action batch {B}")
         dtype = self.action_in.weight.dtype
         x = self.action_in(noisy_actions.to(dtype))
         c = self.time_mlp(sinusoidal_embedding(eta * self.time_scale, x.shape[-1]).to(dtype))
+        if self.point_embed is not None:
+            if point is None:
+                raise ValueError("this action expert is conditioned on the act point: pass point (B, 2)")
+            c = c + self.point_embed(point).to(dtype)[:, None, :]
         rope = self.rotary(x, text_positions(kv.next_position, h))
         for blk, layer in zip(self.blocks, self.layer_map):
             x = blk(x, c, rope, kv.keys[layer], kv.values[layer], kv.key_mask)

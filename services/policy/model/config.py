@@ -230,6 +230,28 @@ class FlowConfig:
 
 
 @dataclass
+class ActPointConfig:
+    """The policy's own pointer: where the instructed hand should act, given to the action expert.
+
+    On every policy pass the backbone's pointer head (``backbone.point_head_dim``) scores the head
+    camera's current-frame tokens against the prompt's last token; the chosen point (a soft-argmax
+    in the 3x3 cells around the best one, normalised image coordinates) is embedded and added to the
+    action expert's AdaLN conditioning. Training adds the pointer's cross-entropy against the token
+    that holds the demonstration's act point (the recorder's ``act_point.npy``, projected into the
+    frame) and, with probability ``teacher_p``, conditions on that labelled point instead of the
+    head's own choice. Why: in simulation the tiny policy's hand ends 15-17 cm from the named object
+    (a scripted grasp gets to 5.5 cm) although the pointer head finds the object 74-91 % of the time;
+    the expert reads the backbone's KV, not the pointer's answer. Off by default: released and older
+    checkpoints load unchanged.
+    """
+
+    enabled: bool = False
+    loss_weight: float = 0.2
+    teacher_p: float = 0.5
+    fourier_bands: int = 6
+
+
+@dataclass
 class EgoSteerConfig:
     name: str = "egosteer-2b"
     inputs: InputConfig = field(default_factory=InputConfig)
@@ -238,6 +260,7 @@ class EgoSteerConfig:
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
     vlm_loss_weight: float = 0.05
+    act_point: ActPointConfig = field(default_factory=ActPointConfig)
 
     def validate(self) -> "EgoSteerConfig":
         """Fail early on sizes that cannot fit together (the joint attention pairs heads with KV heads)."""
@@ -264,6 +287,14 @@ class EgoSteerConfig:
             raise ValueError("train_max_delay must be in [0, chunk_horizon)")
         if self.world_model.grid % 2:
             raise ValueError("DINOv3 grid must be even (2x2 upsampling)")
+        ap = self.act_point
+        if ap.enabled:
+            if b.point_head_dim <= 0:
+                raise ValueError("act_point.enabled needs a pointer head: set backbone.point_head_dim > 0")
+            if "head" not in i.cameras:
+                raise ValueError("act_point.enabled points in the head camera, which is not in inputs.cameras")
+            if not 0.0 <= ap.teacher_p <= 1.0:
+                raise ValueError("act_point.teacher_p must be in [0, 1]")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -288,6 +319,7 @@ def _from_dict(tp: type, d: dict[str, Any]) -> Any:
         "world_model": WorldModelConfig,
         "flow": FlowConfig,
         "expert": ExpertConfig,
+        "act_point": ActPointConfig,
     }
     for k, v in d.items():
         if k in hints and isinstance(v, dict):

@@ -21,6 +21,8 @@ Batch keys (B samples, L prompt tokens, n_cam cameras, k history frames, h = 32,
 ``wm_target``          (B, n_cam, HW, C)      precomputed DINOv3 features (instead of pixels)
 ``camera_motion``      (B, n_cam, 16)         flattened relative camera motion
 ``wm_camera_valid``    (B, n_cam) bool        cameras with a world-model target
+``point_uv``           (B, 2) float           act point label, normalised head-camera (u, v)
+``point_valid``        (B,) bool              the sample has an act point label on the image
 =====================  =====================  ===============================================
 """
 
@@ -54,6 +56,7 @@ class SampleOutput:
     actions: torch.Tensor  # (B, h, 48) normalised relative actions; [:, :delay] == the prefix
     delay: int
     timing_s: dict[str, float]  # backbone, denoise (seconds, synchronised on CUDA)
+    point: torch.Tensor | None = None  # (B, 2) the act point the chunk was conditioned on (act_point)
 
 
 def _sync(device: torch.device) -> None:
@@ -84,7 +87,69 @@ class EgoSteerPolicy(nn.Module):
             **{k: batch[k] for k in BACKBONE_KEYS},
             proprio_valid=batch.get("proprio_valid"),
             generator=generator,
+            return_hidden=self.config.act_point.enabled,
         )
+
+    # ------------------------------------------------------------------ act point
+    @property
+    def point_grid(self) -> tuple[int, int]:
+        """(rows, cols) of the merged-token grid of one frame (the pointer's cells)."""
+        i, b = self.config.inputs, self.config.backbone
+        unit = b.patch_size * b.spatial_merge_size
+        return i.image_height // unit, i.image_width // unit
+
+    def point_logits(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, rows*cols) pointer scores over the head camera's current-frame tokens, queried by the
+        prompt's last token (which has seen the frames, the state and the instruction), and (B,) whether
+        the sample has a head camera at all (without one its scores are zeros: no point to find)."""
+        if kv.hidden_states is None or self.backbone.point_head is None:
+            raise ValueError("act point needs the backbone's hidden states and its pointer head")
+        cfg = self.config
+        ids = batch["input_ids"].to(self.device)
+        present = batch["camera_present"].to(self.device).bool()
+        rows, cols = self.point_grid
+        n = rows * cols
+        groups = cfg.inputs.history_frames // cfg.backbone.temporal_patch_size
+        c = list(cfg.inputs.cameras).index("head")
+        # the head camera's last group starts after the video tokens of the present cameras before it
+        start = present[:, :c].sum(1) * groups * n + (groups - 1) * n
+        is_vid = ids == cfg.backbone.video_token_id
+        order = torch.argsort((~is_vid).to(torch.int8), dim=1, stable=True)  # video positions first
+        pos = order.gather(1, start[:, None] + torch.arange(n, device=ids.device)[None])  # (B, n)
+        h = kv.hidden_states
+        B = h.shape[0]
+        last = kv.key_mask.long().sum(1) - 1
+        query = h[torch.arange(B, device=h.device), last]
+        has_head = present[:, c]
+        pos = torch.where(has_head[:, None], pos, torch.zeros_like(pos))  # any real position; masked below
+        keys = h[torch.arange(B, device=h.device)[:, None], pos]
+        logits = self.backbone.point_head(query, keys).float()
+        return logits.masked_fill(~has_head[:, None], 0.0), has_head
+
+    def act_point(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pointer logits, (B, 2) estimated point; the image centre for samples without a head camera)."""
+        logits, has_head = self.point_logits(kv, batch)
+        est = self.point_estimate(logits.detach())
+        return logits, torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
+
+    def point_cell(self, uv: torch.Tensor) -> torch.Tensor:
+        """(B,) index of the grid cell that holds each normalised point."""
+        rows, cols = self.point_grid
+        c = (uv[:, 0] * cols).long().clamp(0, cols - 1)
+        r = (uv[:, 1] * rows).long().clamp(0, rows - 1)
+        return r * cols + c
+
+    def point_estimate(self, logits: torch.Tensor) -> torch.Tensor:
+        """(B, 2) normalised point: the best cell refined by a soft-argmax over its 3x3 neighbourhood
+        (a plain soft-argmax would average two look-alike objects into the empty space between)."""
+        rows, cols = self.point_grid
+        best = logits.argmax(1)
+        r = torch.arange(rows, device=logits.device).repeat_interleave(cols)
+        c = torch.arange(cols, device=logits.device).repeat(rows)
+        near = ((r[None] - (best // cols)[:, None]).abs() <= 1) & ((c[None] - (best % cols)[:, None]).abs() <= 1)
+        p = torch.softmax(logits.masked_fill(~near, float("-inf")), dim=1)
+        centres = torch.stack([(c.float() + 0.5) / cols, (r.float() + 0.5) / rows], dim=1)  # (n, 2)
+        return p @ centres
 
     def parameter_counts(self) -> dict[str, int]:
         n = lambda m: sum(p.numel() for p in m.parameters()) if m is not None else 0  # noqa: E731
@@ -119,13 +184,14 @@ class EgoSteerPolicy(nn.Module):
             delay = sample_delay(B, fcfg.train_max_delay, device=actions.device, generator=generator)
         delay = delay.to(actions.device).long()
         n = fcfg.num_noise_samples
+        point, l_point, point_metrics = self._training_point(kv, batch, generator)
         kv_n = kv.repeat_interleave(n)
         a_n = actions.repeat_interleave(n, dim=0)
         d_n = delay.repeat_interleave(n, dim=0)
         noise = torch.randn(a_n.shape, device=a_n.device, generator=generator, dtype=a_n.dtype)
         eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
         x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
-        v = self.action_expert(x, eta_tok, kv_n)
+        v = self.action_expert(x, eta_tok, kv_n, None if point is None else point.repeat_interleave(n, dim=0))
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
         l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n)
@@ -144,11 +210,35 @@ class EgoSteerPolicy(nn.Module):
                 pred = self.world_model(actions, batch["camera_motion"].to(self.device), kv, valid)
                 l_wm = world_model_loss(pred, target.to(pred.device), valid, self.config.world_model.loss_reduction)
         total = l_cfm if l_wm is None else l_cfm + self.config.world_model.loss_weight * l_wm
-        metrics = {"loss/cfm": float(l_cfm.detach())}
+        if l_point is not None:
+            total = total + self.config.act_point.loss_weight * l_point
+        metrics = {"loss/cfm": float(l_cfm.detach()), **point_metrics}
         if l_wm is not None:
             metrics["loss/wm"] = float(l_wm.detach())
         metrics["delay/mean"] = float(delay.float().mean())
         return LossOutput(loss=total, cfm=l_cfm, wm=l_wm, metrics=metrics)
+
+    def _training_point(self, kv: BackboneOutput, batch: dict[str, torch.Tensor], generator: torch.Generator | None
+                        ) -> tuple[torch.Tensor | None, torch.Tensor | None, dict[str, float]]:
+        """(point to condition on, pointer cross-entropy or None, metrics) of a training batch."""
+        ap = self.config.act_point
+        if not ap.enabled:
+            return None, None, {}
+        logits, est = self.act_point(kv, batch)
+        if "point_uv" not in batch:
+            return est, None, {}
+        uv = batch["point_uv"].to(self.device).float()
+        valid = batch["point_valid"].to(self.device).bool()
+        teach = valid & (torch.rand(valid.shape, device=self.device, generator=generator) < ap.teacher_p)
+        point = torch.where(teach[:, None], uv, est)
+        if not bool(valid.any()):
+            return point, None, {}
+        target = self.point_cell(uv[valid])
+        loss = torch.nn.functional.cross_entropy(logits[valid], target)
+        acc = (logits[valid].argmax(1) == target).float().mean()
+        err = (est[valid] - uv[valid]).norm(dim=1).mean()
+        return point, loss, {"loss/act_point": float(loss.detach()), "act_point/acc": float(acc),
+                             "act_point/err": float(err)}
 
     def vlm_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Next-token loss on a VLM co-training batch (``input_ids``, ``attention_mask``, ``labels``,
@@ -197,6 +287,7 @@ class EgoSteerPolicy(nn.Module):
         _sync(dev)
         t1 = time.perf_counter()
         B = kv.batch_size
+        point = self.act_point(kv, batch)[1] if self.config.act_point.enabled else None
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
@@ -207,12 +298,12 @@ class EgoSteerPolicy(nn.Module):
                 prefix = prefix[None].expand(B, -1, -1)
 
         def velocity(x: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-            return self.action_expert(x.to(dtype), eta.to(dtype), kv).float()
+            return self.action_expert(x.to(dtype), eta.to(dtype), kv, point).float()
 
         out = euler_sample(velocity, noise, prefix, delay, steps)
         _sync(dev)
         t2 = time.perf_counter()
-        return SampleOutput(actions=out, delay=delay, timing_s={"backbone": t1 - t0, "denoise": t2 - t1})
+        return SampleOutput(actions=out, delay=delay, timing_s={"backbone": t1 - t0, "denoise": t2 - t1}, point=point)
 
 
 def build_model(

@@ -24,7 +24,10 @@ Raw observation keys (all numpy; ``cam`` is one of ``config.inputs.cameras``):
 ``instruction``   str
 training: ``actions`` (h, 48) absolute future states t..t+h-1 in the reference frame, optional
 ``action_mask`` (h,) bool, ``future_images`` {cam: (H, W, 3) uint8} frame t+h-1, ``camera_motion``
-{cam: (4, 4)} = T_c_w(t) @ inv(T_c_w(t+h-1)) (see :func:`relative_camera_motion`), optional ``delay``.
+{cam: (4, 4)} = T_c_w(t) @ inv(T_c_w(t+h-1)) (see :func:`relative_camera_motion`), optional ``delay``,
+optional ``act_point`` (3,) the point the hand should act at, in the reference frame: it becomes
+``point_uv`` (2,) normalised head-camera coordinates and ``point_valid`` (the policy's pointer label,
+:class:`~services.policy.model.config.ActPointConfig`); every training sample carries both keys.
 """
 
 from __future__ import annotations
@@ -154,6 +157,21 @@ def scale_intrinsics(K: NDArray, raw_hw: tuple[int, int], new_hw: tuple[int, int
 def resize_image(img: NDArray, height: int, width: int) -> NDArray:
     """The resize the transform applies (area when shrinking), for callers that resize early."""
     return _resize(_check_image(img, "image"), height, width)
+
+
+def act_point_uv(p_ref: Any, T_cam_ref: NDArray, K: NDArray, raw_hw: tuple[int, int]) -> tuple[NDArray, bool]:
+    """Normalised image coordinates ((u + 0.5) / W, (v + 0.5) / H) of a reference-frame point in the head
+    camera (OpenCV pinhole, pixel centres at integers), and whether it is in front and on the image."""
+    p = np.asarray(p_ref, dtype=np.float64).reshape(-1)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return np.zeros(2, np.float32), False
+    pc = T_cam_ref[:3, :3] @ p + T_cam_ref[:3, 3]
+    if pc[2] <= 1e-6:
+        return np.zeros(2, np.float32), False
+    h, w = raw_hw
+    uv = np.array([(K[0, 0] * pc[0] / pc[2] + K[0, 2] + 0.5) / w, (K[1, 1] * pc[1] / pc[2] + K[1, 2] + 0.5) / h])
+    ok = bool(np.all((uv >= 0.0) & (uv < 1.0)))
+    return (uv if ok else np.zeros(2)).astype(np.float32), ok
 
 
 def patchify_video(frames: NDArray, patch: int, temporal: int, merge: int) -> NDArray:
@@ -361,6 +379,11 @@ class EgoSteerTransform:
         }
         if "actions" in sample and sample["actions"] is not None:
             out.update(self._training_targets(sample, T, state_t))
+            uv, ok = np.zeros(2, np.float32), False
+            if sample.get("act_point") is not None and "head" in images and "head" in intr:
+                uv, ok = act_point_uv(sample["act_point"], T, np.asarray(intr["head"], np.float64),
+                                      np.asarray(images["head"]).shape[1:3])
+            out["point_uv"], out["point_valid"] = uv, np.bool_(ok)
         return out
 
     def _training_targets(self, sample: Mapping[str, Any], T: NDArray, state_t: NDArray) -> dict[str, Any]:
