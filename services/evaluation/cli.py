@@ -28,6 +28,8 @@ def eval_command(
                                                   "(0: switch at the seam; see services/teleop/rtc.py)")] = 0,
     unseen_paraphrases: Annotated[bool, typer.Option(help="instruct every trial with a rewrite of its instruction that no "
                                                           "training template uses (services/evaluation/paraphrase.py)")] = False,
+    oracle_point: Annotated[bool, typer.Option(help="steer every chunk with the simulator's true act point instead of "
+                                                    "the policy's own (act_point checkpoints): success when its pointer is right")] = False,
     live: Annotated[bool, typer.Option(help="run the trials through a running stack (egosteer up, docker compose up) with "
                                             "asynchronous inference over the bus; its policy server must serve --checkpoint. "
                                             "Latency, resolution, prefix mode, noise and blending are then the stack's own")] = False,
@@ -55,8 +57,8 @@ def eval_command(
     console = Console()
     node = None
     if live:
-        if videos or unseen_paraphrases:
-            typer.echo("error: --videos and --unseen-paraphrases are in-process options (record the live stack with "
+        if videos or unseen_paraphrases or oracle_point:
+            typer.echo("error: --videos, --unseen-paraphrases and --oracle-point are in-process options (record the live stack with "
                        "`egosteer monitor --rerun FILE.rrd`)", err=True)
             raise typer.Exit(2)
         try:
@@ -70,7 +72,7 @@ def eval_command(
         cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                          video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
                          noise_scale=noise_scale, max_time_s=max_time_s, blend_steps=blend_steps,
-                         paraphrase=unseen_paraphrase if unseen_paraphrases else None)
+                         paraphrase=unseen_paraphrase if unseen_paraphrases else None, oracle_point=oracle_point)
         try:
             ev = Evaluator(checkpoint, cfg)
         except EvalError as e:
@@ -80,7 +82,8 @@ def eval_command(
     _write_run(out, checkpoint, live=live, tasks=names, trials=trials, seed0=seed0, max_time_s=max_time_s,
                **({"served_id": served_id} if live else
                   {"latency_steps": latency_steps, "image_size": [width, height], "prefix_mode": prefix_mode,
-                   "noise_scale": noise_scale, "blend_steps": blend_steps, "unseen_paraphrases": unseen_paraphrases}))
+                   "noise_scale": noise_scale, "blend_steps": blend_steps, "unseen_paraphrases": unseen_paraphrases,
+                   "oracle_point": oracle_point}))
     log = out / "trials.jsonl"
     log.write_text("")
     total = len(names) * trials

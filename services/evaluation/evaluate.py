@@ -45,6 +45,9 @@ class EvalConfig:
     prefix_mode: str = "rtc"  # "naive": the no-RTC baseline (unconditioned chunks, prefix pasted)
     noise_scale: float | None = None  # initial-noise scale at inference (default: the checkpoint's)
     blend_steps: int = 0  # executor seam blending (services.teleop.rtc): new steps cross-faded from the old plan
+    #: steer every chunk with the simulator's true act point instead of the policy's own (act_point
+    #: checkpoints): what the policy does when its pointer is right, an upper bound on its pointing
+    oracle_point: bool = False
 
 
 def check_tasks(tasks: Sequence[str]) -> list[str]:
@@ -117,13 +120,8 @@ def palm_to_target(world: Any, task: Any) -> float | None:
     return min(float(np.linalg.norm(world.palm(s) - world.pos(target))) for s in sides)
 
 
-def pointer_error_px(sim: Any, point: Sequence[float]) -> float | None:
-    """Head-image distance (px) from the policy's act point (normalised (u, v), from its chunk) to where the
-    instructed hand should act now (``Simulator.act_point``), or None when that point is off the image.
-
-    Measured when the chunk arrives, a few control steps after its frame: close enough for a point
-    that moves only once the object is held.
-    """
+def true_point(sim: Any) -> tuple[float, float] | None:
+    """Normalised head-image (u, v) of where the instructed hand should act now, or None (off the image)."""
     from services.policy.model.preprocess import act_point_uv
 
     p = sim.act_point()
@@ -132,8 +130,20 @@ def pointer_error_px(sim: Any, point: Sequence[float]) -> float | None:
     K, T = sim.camera_calibration("head")
     w, h = sim.image_size or (128, 96)
     uv, ok = act_point_uv(p, T, K, (h, w))
-    if not ok:
+    return (float(uv[0]), float(uv[1])) if ok else None
+
+
+def pointer_error_px(sim: Any, point: Sequence[float]) -> float | None:
+    """Head-image distance (px) from the policy's act point (normalised (u, v), from its chunk) to where the
+    instructed hand should act now (``Simulator.act_point``), or None when that point is off the image.
+
+    Measured when the chunk arrives, a few control steps after its frame: close enough for a point
+    that moves only once the object is held.
+    """
+    uv = true_point(sim)
+    if uv is None:
         return None
+    w, h = sim.image_size or (128, 96)
     return float(np.hypot((point[0] - uv[0]) * w, (point[1] - uv[1]) * h))
 
 
@@ -227,6 +237,10 @@ class Evaluator:
         self.checkpoint = Path(checkpoint)
         self._instruction = ""
         self.driver = RuntimePolicy(runtime, latency_steps=config.latency_steps)
+        if config.oracle_point:
+            if not runtime.config.act_point.enabled:
+                raise EvalError(f"{checkpoint} has no act point (act_point.enabled): --oracle-point cannot steer it")
+            self.driver.point_source = lambda: true_point(self.stack.sim)
         schedule = RtcSchedule(blend=config.blend_steps)  # delay 4: the deployment schedule whatever the latency
         self.stack = RobotStack(image_size=config.image_size, policy=self.driver, arbiter=ArbiterConfig(schedule=schedule))
 

@@ -72,6 +72,9 @@ class InferenceRequest:
     instruction: str | None = None  # overrides the instruction topic when given
     request_id: int = 0
     stamp_ns: int = 0
+    #: steer by pointing: a normalised head-image (u, v) in [0, 1] used instead of the policy's own act
+    #: point (checkpoints with ``act_point``; an operator's click, or the evaluator's ``--oracle-point``)
+    point: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_id, str) or not self.robot_id:
@@ -91,6 +94,14 @@ class InferenceRequest:
             not isinstance(self.instruction, str) or len(self.instruction) > MAX_INSTRUCTION_CHARS
         ):
             raise RequestError("bad_instruction", "instruction must be a string of at most 2048 characters")
+        if self.point is not None:
+            try:
+                u, v = (float(x) for x in self.point)
+            except (TypeError, ValueError):
+                raise RequestError("bad_request", "point must be two numbers (u, v)") from None
+            if not (0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
+                raise RequestError("bad_request", f"point {self.point!r} outside the image ([0, 1] x [0, 1])")
+            self.point = (u, v)
 
     def to_params(self) -> dict[str, Any]:
         """msgpack-able params of ``RpcRequest(method="infer")``."""
@@ -105,13 +116,15 @@ class InferenceRequest:
         }
         if self.instruction is not None:
             out["instruction"] = self.instruction
+        if self.point is not None:
+            out["point"] = list(self.point)
         return out
 
     @classmethod
     def from_params(cls, params: Any) -> "InferenceRequest":
         if not isinstance(params, dict):
             raise RequestError("bad_request", "params must be a map")
-        allowed = {"robot_id", "step", "state", "delay", "prefix", "instruction", "request_id", "stamp_ns"}
+        allowed = {"robot_id", "step", "state", "delay", "prefix", "instruction", "request_id", "stamp_ns", "point"}
         unknown = set(params) - allowed
         if unknown:
             raise RequestError("bad_request", f"unknown fields {sorted(unknown)[:5]}")
@@ -128,4 +141,5 @@ class InferenceRequest:
             instruction=params.get("instruction"),
             request_id=params.get("request_id", 0),
             stamp_ns=params.get("stamp_ns", 0),
+            point=params.get("point"),
         )

@@ -337,6 +337,8 @@ class PolicyRuntime:
     def infer(self, req: InferenceRequest) -> ActionChunk:
         """One chunk for ``req``: preprocess, one backbone pass, ``num_steps`` denoising steps."""
         self.check_request(req)
+        if req.point is not None and not self.config.act_point.enabled:
+            raise self.reject("bad_request", "this checkpoint has no act point: a request's point cannot steer it")
         t0 = time.perf_counter()
         sample, valid, stamp = self._observation(req)
         try:
@@ -356,6 +358,7 @@ class PolicyRuntime:
                 out = self.model.sample_actions(
                     batch, prefix=prefix, delay=req.delay if conditioned else 0, num_steps=self.num_steps,
                     generator=self._gen, noise_scale=self.noise_scale,
+                    point=None if req.point is None else torch.tensor([req.point], dtype=torch.float32),
                 )
             except Exception as e:
                 self.rejects["inference_error"] += 1

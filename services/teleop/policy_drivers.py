@@ -89,6 +89,9 @@ class RuntimePolicy(_Delayed):
         runtime.clock = lambda: self._now  # frame ages are judged on simulated time
         self.instruction = instruction
         self.last_chunk: Any = None  # the latest chunk inferred (evaluation diagnostics read its point)
+        #: steer by pointing: called at each request for a normalised head-image point, or None (the
+        #: policy's own act point); the evaluator's --oracle-point gives the simulator's true point
+        self.point_source: Callable[[], tuple[float, float] | None] | None = None
 
     def set_instruction(self, text: str) -> None:
         if self.instruction is None:
@@ -106,7 +109,8 @@ class RuntimePolicy(_Delayed):
         self.counts["requests"] += 1
         try:
             ir = InferenceRequest(robot_id=self.runtime.robot_id, step=req.step, state=state, delay=req.delay,
-                                  prefix=req.prefix if req.delay else np.zeros((0, 48)), instruction=self.instruction)
+                                  prefix=req.prefix if req.delay else np.zeros((0, 48)), instruction=self.instruction,
+                                  point=self.point_source() if self.point_source is not None else None)
             chunk = self.runtime.infer(ir)
             self.last_chunk = chunk
             self._push(req.step, chunk)

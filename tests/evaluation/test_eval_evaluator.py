@@ -117,3 +117,25 @@ def test_unseen_paraphrase_trials_are_scored_apart(fixed_checkpoint):
     assert told and set(told) == {t.instruction}, "every chunk was conditioned on the paraphrase, not the template"
     assert summary["unseen_paraphrases"]["trials"] == 1
     assert "Unseen paraphrases" in markdown(summary)
+
+
+def test_oracle_point_steers_every_chunk_with_the_true_point(fixed_checkpoint, tmp_path):
+    """--oracle-point: each chunk is conditioned on the simulator's own act point (pointer error 0);
+    a checkpoint without an act point is refused before any trial."""
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+
+    with pytest.raises(EvalError, match="has no act point"):
+        Evaluator(fixed_checkpoint, EvalConfig(tasks=["press_button"], oracle_point=True))
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    cfg.backbone.point_head_dim = 16
+    cfg.act_point.enabled = True
+    ck = tmp_path / "pointed"
+    save_checkpoint(ck, build_model(cfg, seed=0), default_transform(cfg), metadata={"step": 0})
+    base = dict(tasks=["press_button"], trials=1, max_time_s=1.5, image_size=(128, 96))
+    own, _ = Evaluator(ck, EvalConfig(**base)).run()
+    told, summary = Evaluator(ck, EvalConfig(**base, oracle_point=True)).run()
+    assert own[0].extra["pointer_error_px"] > 1.0, "an untrained pointer is off"
+    # chunks arrive 4 steps after their frame: the button has not moved, so the point is exact
+    assert told[0].extra["pointer_error_px"] < 0.5 and told[0].extra["pointer_within_16px"] == 1.0
+    assert "act point error (px)" in markdown(summary)

@@ -267,13 +267,15 @@ class EgoSteerPolicy(nn.Module):
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         noise_scale: float | None = None,
+        point: torch.Tensor | None = None,
     ) -> SampleOutput:
         """Euler-integrate a chunk conditioned on a committed prefix of ``delay`` normalised actions.
 
         The backbone runs once; every denoising step reuses its KV cache. The world model is never
         run here. ``delay`` beyond the trained maximum is refused (the model never saw it).
         ``noise_scale`` (default: the config's ``inference_noise_scale``) scales a drawn ``noise``;
-        an explicit ``noise`` is used as given.
+        an explicit ``noise`` is used as given. ``point`` (B, 2) replaces the act point the pointer
+        would choose (``act_point`` checkpoints only).
         """
         fcfg, h, A = self.config.flow, self.config.inputs.chunk_horizon, self.config.inputs.action_dim
         max_d = max(fcfg.train_max_delay, 0)
@@ -287,7 +289,12 @@ class EgoSteerPolicy(nn.Module):
         _sync(dev)
         t1 = time.perf_counter()
         B = kv.batch_size
-        point = self.act_point(kv, batch)[1] if self.config.act_point.enabled else None
+        if point is not None and not self.config.act_point.enabled:
+            raise ValueError("this checkpoint has no act point (act_point.enabled is false)")
+        if point is not None:
+            point = point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
+        elif self.config.act_point.enabled:
+            point = self.act_point(kv, batch)[1]
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
