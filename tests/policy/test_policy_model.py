@@ -296,3 +296,33 @@ def test_expert_heads_may_share_backbone_kv_heads(transform, tiny_cfg, rng):
     bad.action_expert.num_heads, bad.action_expert.hidden_size = 3, 96
     with pytest.raises(ValueError, match="multiple"):
         bad.validate()
+
+
+def test_wrist_position_weight_makes_a_wrong_reach_cost_more(batch_two_cams):
+    """flow.wrist_pos_weight: the same 5 cm error on the 3 wrist-position dimensions of one hand costs
+    k times more than at the paper's plain mean, an error on a fingertip dimension costs less."""
+    from shared.layout import HAND_SLICES
+
+    torch.manual_seed(0)
+    B, h, A = 2, 32, 48
+    a, n = torch.randn(B, h, A), torch.randn(B, h, A)
+    suffix = torch.ones(B, h, dtype=torch.bool)
+    exact = a - n
+    wrist, tip = exact.clone(), exact.clone()
+    wrist[..., HAND_SLICES["left"].wrist_pos] += 0.5
+    tip[..., HAND_SLICES["left"].fingertips.start:HAND_SLICES["left"].fingertips.start + 3] += 0.5
+    w = torch.ones(A)
+    for hs in HAND_SLICES.values():
+        w[hs.wrist_pos] = 8.0
+    assert float(cfm_loss(exact, a, n, suffix, dim_weights=w)) == pytest.approx(0.0, abs=1e-9)
+    plain_w, plain_t = float(cfm_loss(wrist, a, n, suffix)), float(cfm_loss(tip, a, n, suffix))
+    assert plain_w == pytest.approx(plain_t)
+    weighted_w, weighted_t = float(cfm_loss(wrist, a, n, suffix, dim_weights=w)), float(cfm_loss(tip, a, n, suffix, dim_weights=w))
+    assert weighted_w == pytest.approx(plain_w * 8 * 48 / (6 * 8 + 42), rel=1e-5)
+    assert weighted_t < plain_t
+    assert torch.equal(cfm_loss(wrist, a, n, suffix, dim_weights=torch.ones(A)), cfm_loss(wrist, a, n, suffix))
+
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.wrist_pos_weight = 0.0
+    with pytest.raises(ValueError, match="wrist_pos_weight"):
+        cfg.validate()

@@ -225,6 +225,11 @@ class FlowConfig:
             raise ValueError(f"noise_scale must be in [0, 1], got {scale}")
         return scale
     time_embed_scale: float = 1000.0  # eta in [0, 1] scaled before the sinusoidal embedding
+    #: weight of the 6 wrist-position dimensions in L_CFM against 1 for the other 42 (1: the paper's
+    #: plain mean). Why: the reach lives in 3 of 48 dimensions, so an equal mean lets a chunk that
+    #: moves the right amount in the average direction cost little (session 15: 5-12 cm chunk-end
+    #: errors on held-out demonstrations at the paper's weighting)
+    wrist_pos_weight: float = 1.0
     deploy_delay: int = 4
     deploy_keep_steps: int = 12  # of 32 predicted steps, keep 12: 4 prefix + 8 executed
 
@@ -283,6 +288,8 @@ class EgoSteerConfig:
             raise ValueError(f"image size must be a multiple of patch*merge = {unit}")
         if i.drop_camera is not None and i.drop_camera not in i.cameras:
             raise ValueError(f"drop_camera {i.drop_camera!r} is not one of {i.cameras}")
+        if self.flow.wrist_pos_weight <= 0:
+            raise ValueError("flow.wrist_pos_weight must be > 0")
         if not 0 <= self.flow.train_max_delay < i.chunk_horizon:
             raise ValueError("train_max_delay must be in [0, chunk_horizon)")
         if self.world_model.grid % 2:

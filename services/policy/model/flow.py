@@ -63,9 +63,16 @@ def cfm_loss(
     noise: torch.Tensor,
     suffix: torch.Tensor,
     action_mask: torch.Tensor | None = None,
+    dim_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """L_CFM: mean squared error of the velocity against ``a - eps`` over suffix (and valid) steps."""
-    err = (velocity.float() - (actions.float() - noise.float())).pow(2).mean(-1)  # (B, h)
+    """L_CFM: mean squared error of the velocity against ``a - eps`` over suffix (and valid) steps;
+    ``dim_weights`` (A,) makes it a weighted mean over the action dimensions (default: all equal)."""
+    sq = (velocity.float() - (actions.float() - noise.float())).pow(2)
+    if dim_weights is None:
+        err = sq.mean(-1)  # (B, h)
+    else:
+        w_d = dim_weights.to(sq.device, torch.float32)
+        err = (sq * w_d).sum(-1) / w_d.sum()
     w = suffix.float()
     if action_mask is not None:
         w = w * action_mask.float()

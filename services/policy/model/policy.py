@@ -194,7 +194,7 @@ class EgoSteerPolicy(nn.Module):
         v = self.action_expert(x, eta_tok, kv_n, None if point is None else point.repeat_interleave(n, dim=0))
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
-        l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n)
+        l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n, self._cfm_dim_weights())
 
         l_wm = None
         if self.world_model is not None:
@@ -217,6 +217,17 @@ class EgoSteerPolicy(nn.Module):
             metrics["loss/wm"] = float(l_wm.detach())
         metrics["delay/mean"] = float(delay.float().mean())
         return LossOutput(loss=total, cfm=l_cfm, wm=l_wm, metrics=metrics)
+
+    def _cfm_dim_weights(self) -> torch.Tensor | None:
+        w = self.config.flow.wrist_pos_weight
+        if w == 1.0:
+            return None
+        from shared.layout import HAND_SLICES
+
+        d = torch.ones(self.config.inputs.action_dim, device=self.device)
+        for hs in HAND_SLICES.values():
+            d[hs.wrist_pos] = w
+        return d
 
     def _training_point(self, kv: BackboneOutput, batch: dict[str, torch.Tensor], generator: torch.Generator | None
                         ) -> tuple[torch.Tensor | None, torch.Tensor | None, dict[str, float]]:

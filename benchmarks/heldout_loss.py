@@ -1,0 +1,67 @@
+"""Training loss on held-out demonstrations vs on training ones: does the policy generalise or memorise?
+
+Same checkpoint, same sampling (every ``--stride``-th frame, fixed noise and flow times, eval mode),
+per task: the flow-matching loss on episodes the model was trained on against episodes from seeds it
+never saw. A held-out loss far above the training loss says the model recognises training scenes
+rather than reading where the objects are.
+
+    .venv/bin/python benchmarks/heldout_loss.py --checkpoint CK --train 'runs/s15/demos_0/demos-00000.tar' \
+        --heldout 'runs/s15/heldout/*.tar'
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+
+def losses(model, tf, asm, pattern: str, per_task: int, stride: int, cameras) -> dict[str, list[float]]:
+    from services.trainer.episodes import index_shard, load_episode
+
+    out: dict[str, list[float]] = defaultdict(list)
+    seen: dict[str, int] = defaultdict(int)
+    for shard in sorted(glob.glob(pattern)):
+        for entry in index_shard(shard).episodes:
+            if seen[entry.task] >= per_task:
+                continue
+            seen[entry.task] += 1
+            le = load_episode(shard, entry, cameras)
+            items = [tf(asm.assemble(le, t, 0, 4), train=False) for t in range(0, len(le), stride)]
+            for i in range(0, len(items), 16):
+                batch = tf.collate(items[i:i + 16])
+                with torch.no_grad():
+                    g = torch.Generator().manual_seed(i)
+                    out[entry.task].append(float(model.compute_loss(batch, generator=g).cfm))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--train", required=True)
+    ap.add_argument("--heldout", required=True)
+    ap.add_argument("--per-task", type=int, default=2)
+    ap.add_argument("--stride", type=int, default=8)
+    args = ap.parse_args()
+
+    from services.policy.model import load_checkpoint
+    from services.trainer.episodes import SampleAssembler
+
+    ck = load_checkpoint(args.checkpoint, with_world_model=False)
+    model, tf, cfg = ck.model.eval(), ck.transform, ck.config
+    asm = SampleAssembler(cfg)
+    cams = tuple(cfg.inputs.cameras)
+    tr = losses(model, tf, asm, args.train, args.per_task, args.stride, cams)
+    ho = losses(model, tf, asm, args.heldout, args.per_task, args.stride, cams)
+    print(f"{'task':16s} {'train CFM':>10s} {'held-out CFM':>13s} {'ratio':>6s}")
+    for t in sorted(set(tr) & set(ho)):
+        a, b = np.mean(tr[t]), np.mean(ho[t])
+        print(f"{t:16s} {a:10.4f} {b:13.4f} {b / a:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
