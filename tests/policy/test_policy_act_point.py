@@ -191,36 +191,38 @@ def test_pointer_learns_which_square_the_instruction_names():
     assert np.mean(acc[-30:]) > 0.9, f"pointer accuracy {np.mean(acc[-30:]):.2f}"
 
 
-def test_runtime_chunks_carry_the_point(tmp_path):
+def _fed_runtime(model, cfg, directory, rng, **kw):
+    """A PolicyRuntime on a saved copy of ``model`` with 4 s of both cameras and an instruction."""
     from services.policy.model import save_checkpoint
-    from services.policy.protocol import InferenceRequest
     from services.policy.runtime import PolicyRuntime
-    from shared.codec import decode, encode
-    from shared.schemas import ActionChunk
 
-    cfg = _cfg()
-    model = build_model(cfg, seed=0).eval()
-    ck = save_checkpoint(tmp_path / "ck", model, default_transform(cfg), include_world_model=False)
+    ck = save_checkpoint(directory, model, default_transform(cfg), include_world_model=False)
     now = {"t": 10.0}
-    rt = PolicyRuntime(ck, robot_id="sim0", device="cpu", clock=lambda: now["t"], num_steps=2)
-    rng = np.random.default_rng(6)
+    rt = PolicyRuntime(ck, robot_id="r", device="cpu", clock=lambda: now["t"], num_steps=2, **kw)
     K = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
     for i in range(40):
         now["t"] += 0.1
         for cam in ("head", "chest"):
             rt.observe_frame(cam, rng.integers(0, 255, (96, 128, 3), dtype=np.uint8), K, stamp_ns=i + 1)
     rt.set_instruction("pick up the cup")
-    state = raw_sample(cfg, rng, training=False)["state_history"][-1]
-    chunk = rt.infer(InferenceRequest(robot_id="sim0", step=0, state=state, delay=0, prefix=np.zeros((0, 48))))
+    return rt, raw_sample(cfg, rng, training=False)["state_history"][-1]
+
+
+def test_runtime_chunks_carry_the_point(tmp_path):
+    from services.policy.protocol import InferenceRequest
+    from shared.codec import decode, encode
+    from shared.schemas import ActionChunk
+
+    cfg = _cfg()
+    rt, state = _fed_runtime(build_model(cfg, seed=0).eval(), cfg, tmp_path / "ck", np.random.default_rng(6))
+    chunk = rt.infer(InferenceRequest(robot_id="r", step=0, state=state, delay=0, prefix=np.zeros((0, 48))))
     assert chunk.point is not None and all(0.0 <= x <= 1.0 for x in chunk.point)
     back = decode(encode(chunk), ActionChunk)
     assert back.point == pytest.approx(chunk.point)
 
 
 def test_a_request_point_steers_the_chunk(tmp_path):
-    from services.policy.model import save_checkpoint
     from services.policy.protocol import InferenceRequest, RequestError
-    from services.policy.runtime import PolicyRuntime
 
     with pytest.raises(RequestError, match="outside the image"):
         InferenceRequest(robot_id="r", step=0, state=np.zeros(48), point=(1.2, 0.5))
@@ -228,7 +230,6 @@ def test_a_request_point_steers_the_chunk(tmp_path):
     assert InferenceRequest.from_params(req.to_params()).point == (0.25, 0.75)
 
     rng = np.random.default_rng(7)
-    K = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
     chunks = {}
     for enabled in (True, False):
         cfg = _cfg(enabled=enabled)
@@ -237,15 +238,7 @@ def test_a_request_point_steers_the_chunk(tmp_path):
         if enabled:
             with torch.no_grad():
                 model.action_expert.point_embed.mlp[-1].weight.normal_(0, 0.5)
-        ck = save_checkpoint(tmp_path / f"ck{enabled}", model, default_transform(cfg), include_world_model=False)
-        now = {"t": 10.0}
-        rt = PolicyRuntime(ck, robot_id="r", device="cpu", clock=lambda: now["t"], num_steps=2, noise_scale=0.0)
-        for i in range(40):
-            now["t"] += 0.1
-            for cam in ("head", "chest"):
-                rt.observe_frame(cam, rng.integers(0, 255, (96, 128, 3), dtype=np.uint8), K, stamp_ns=i + 1)
-        rt.set_instruction("pick up the cup")
-        state = raw_sample(cfg, rng, training=False)["state_history"][-1]
+        rt, state = _fed_runtime(model, cfg, tmp_path / f"ck{enabled}", rng, noise_scale=0.0)
         if not enabled:
             with pytest.raises(RequestError, match="no act point"):
                 rt.infer(InferenceRequest(robot_id="r", step=0, state=state, point=(0.5, 0.5)))
