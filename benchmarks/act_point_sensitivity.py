@@ -12,7 +12,6 @@ geometry). A policy that reaches where it is pointed moves its chunk with the po
 from __future__ import annotations
 
 import argparse
-import glob
 
 import numpy as np
 import torch
@@ -27,49 +26,29 @@ def main() -> None:
     ap.add_argument("--shift", type=float, default=0.1, help="of the image width")
     args = ap.parse_args()
 
-    from services.policy.model import load_checkpoint
+    from demo_episodes import demo_episodes, deterministic_chunk, instructed_wrist, load_policy, observation
     from services.policy.model.preprocess import act_point_uv
-    from services.trainer.episodes import SampleAssembler, index_shard, load_episode
-    from shared.layout import HAND_SLICES
 
-    ck = load_checkpoint(args.checkpoint, with_world_model=False)
-    model, tf, cfg = ck.model.eval(), ck.transform, ck.config
+    model, tf, cfg, asm = load_policy(args.checkpoint)
     if not cfg.act_point.enabled:
         raise SystemExit(f"{args.checkpoint} has no act point")
-    asm = SampleAssembler(cfg)
     tasks = args.tasks.split(",")
-    seen = {t: 0 for t in tasks}
     out: dict[str, list[float]] = {t: [] for t in tasks}
     geo: dict[str, list[float]] = {t: [] for t in tasks}
-    for shard in sorted(glob.glob(args.shards)):
-        idx = index_shard(shard)
-        for entry in idx.episodes:
-            task = entry.task
-            if task not in seen or seen[task] >= args.episodes:
-                continue
-            le = load_episode(shard, entry, tuple(cfg.inputs.cameras))
-            if le.act_point is None:
-                continue
-            seen[task] += 1
-            side = "left" if "left hand" in le.ep.instructions[0].lower() else "right"
-            s = asm.assemble(le, 0, 0, 0)
-            K = s["intrinsics"]["head"]
-            uv, ok = act_point_uv(s["act_point"], s["T_cam_ref"], K, s["images"]["head"].shape[1:3])
-            if not ok:
-                continue
-            item = tf({k: v for k, v in s.items() if k not in ("actions", "action_mask", "delay", "act_point")})
-            batch = tf.collate([item])
-            ends = []
-            for du in (-args.shift, 0.0, args.shift):
-                p = torch.tensor([[min(max(uv[0] + du, 0.0), 1.0), uv[1]]], dtype=torch.float32)
-                a = model.sample_actions(batch, point=p, noise=torch.zeros(1, cfg.inputs.chunk_horizon, 48)).actions
-                absolute = tf.decode_actions(a[0].numpy(), item["state_t"])
-                ends.append(absolute[-1, HAND_SLICES[side].wrist_pos])
-            out[task].append(float(np.linalg.norm(ends[2] - ends[0]) / 2))
-            pc = s["T_cam_ref"][:3, :3] @ s["act_point"] + s["T_cam_ref"][:3, 3]
-            geo[task].append(float(args.shift * s["images"]["head"].shape[2] / K[0, 0] * pc[2]))
-        if all(v >= args.episodes for v in seen.values()):
-            break
+    for task, le in demo_episodes(args.shards, tasks, tuple(cfg.inputs.cameras), args.episodes):
+        if le.act_point is None:
+            continue
+        s = asm.assemble(le, 0, 0, 0)
+        K, T = s["intrinsics"]["head"], s["T_cam_ref"]
+        uv, ok = act_point_uv(s["act_point"], T, K, s["images"]["head"].shape[1:3])
+        if not ok:
+            continue
+        item, ws = observation(tf, s), instructed_wrist(le)
+        ends = [deterministic_chunk(model, tf, item, torch.tensor([[min(max(uv[0] + du, 0.0), 1.0), uv[1]]]))[-1, ws]
+                for du in (-args.shift, args.shift)]
+        out[task].append(float(np.linalg.norm(ends[1] - ends[0]) / 2))
+        depth = (T[:3, :3] @ s["act_point"] + T[:3, 3])[2]
+        geo[task].append(float(args.shift * s["images"]["head"].shape[2] / K[0, 0] * depth))
     for t in tasks:
         if out[t]:
             print(f"{t}: {len(out[t])} episodes; chunk-end wrist moves {100 * np.mean(out[t]):.2f} cm per "

@@ -12,7 +12,6 @@ rather than reading where the objects are.
 from __future__ import annotations
 
 import argparse
-import glob
 from collections import defaultdict
 
 import numpy as np
@@ -20,22 +19,15 @@ import torch
 
 
 def losses(model, tf, asm, pattern: str, per_task: int, stride: int, cameras) -> dict[str, list[float]]:
-    from services.trainer.episodes import index_shard, load_episode
+    from demo_episodes import demo_episodes
 
     out: dict[str, list[float]] = defaultdict(list)
-    seen: dict[str, int] = defaultdict(int)
-    for shard in sorted(glob.glob(pattern)):
-        for entry in index_shard(shard).episodes:
-            if seen[entry.task] >= per_task:
-                continue
-            seen[entry.task] += 1
-            le = load_episode(shard, entry, cameras)
-            items = [tf(asm.assemble(le, t, 0, 4), train=False) for t in range(0, len(le), stride)]
-            for i in range(0, len(items), 16):
-                batch = tf.collate(items[i:i + 16])
-                with torch.no_grad():
-                    g = torch.Generator().manual_seed(i)
-                    out[entry.task].append(float(model.compute_loss(batch, generator=g).cfm))
+    for task, le in demo_episodes(pattern, None, cameras, per_task):
+        items = [tf(asm.assemble(le, t, 0, 4), train=False) for t in range(0, len(le), stride)]
+        for i in range(0, len(items), 16):
+            with torch.no_grad():
+                g = torch.Generator().manual_seed(i)
+                out[task].append(float(model.compute_loss(tf.collate(items[i:i + 16]), generator=g).cfm))
     return out
 
 
@@ -48,12 +40,9 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=8)
     args = ap.parse_args()
 
-    from services.policy.model import load_checkpoint
-    from services.trainer.episodes import SampleAssembler
+    from demo_episodes import load_policy
 
-    ck = load_checkpoint(args.checkpoint, with_world_model=False)
-    model, tf, cfg = ck.model.eval(), ck.transform, ck.config
-    asm = SampleAssembler(cfg)
+    model, tf, cfg, asm = load_policy(args.checkpoint)
     cams = tuple(cfg.inputs.cameras)
     tr = losses(model, tf, asm, args.train, args.per_task, args.stride, cams)
     ho = losses(model, tf, asm, args.heldout, args.per_task, args.stride, cams)

@@ -12,11 +12,9 @@ failure with small open-loop errors is compounding drift; large ones say the chu
 from __future__ import annotations
 
 import argparse
-import glob
 from collections import defaultdict
 
 import numpy as np
-import torch
 
 
 def main() -> None:
@@ -27,34 +25,21 @@ def main() -> None:
     ap.add_argument("--frames", default="0,15,30,45")
     args = ap.parse_args()
 
-    from services.policy.model import load_checkpoint
-    from services.trainer.episodes import SampleAssembler, index_shard, load_episode
-    from shared.layout import HAND_SLICES, change_frame
+    from demo_episodes import demo_episodes, deterministic_chunk, instructed_wrist, load_policy, observation
+    from shared.layout import change_frame
 
-    ck = load_checkpoint(args.checkpoint, with_world_model=False)
-    model, tf, cfg = ck.model.eval(), ck.transform, ck.config
-    asm = SampleAssembler(cfg)
+    model, tf, cfg, asm = load_policy(args.checkpoint)
     tasks, frames = args.tasks.split(","), [int(x) for x in args.frames.split(",")]
     rows: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
     h = cfg.inputs.chunk_horizon
-    for shard in sorted(glob.glob(args.shards)):
-        for entry in index_shard(shard).episodes:
-            if entry.task not in tasks:
-                continue
-            le = load_episode(shard, entry, tuple(cfg.inputs.cameras))
-            ws = HAND_SLICES["left" if "left hand" in le.ep.instructions[0].lower() else "right"].wrist_pos
-            for t in frames:
-                if t + h > len(le):
-                    continue
-                s = asm.assemble(le, t, 0, 0)
-                item = tf({k: v for k, v in s.items() if k not in ("actions", "action_mask", "delay", "act_point")})
-                with torch.no_grad():
-                    a = model.sample_actions(tf.collate([item]), noise=torch.zeros(1, h, 48)).actions
-                pred = tf.decode_actions(a[0].numpy(), item["state_t"])
-                demo = change_frame(s["actions"], s["T_cam_ref"])
-                now = item["state_t"][ws]
-                rows[entry.task].append((float(np.linalg.norm(pred[-1, ws] - demo[-1, ws])),
-                                         float(np.linalg.norm(demo[-1, ws] - now)), float(np.linalg.norm(pred[-1, ws] - now))))
+    for task, le in demo_episodes(args.shards, tasks, tuple(cfg.inputs.cameras)):
+        ws = instructed_wrist(le)
+        for t in (t for t in frames if t + h <= len(le)):
+            s = asm.assemble(le, t, 0, 0)
+            item = observation(tf, s)
+            pred, demo, now = deterministic_chunk(model, tf, item), change_frame(s["actions"], s["T_cam_ref"]), item["state_t"][ws]
+            rows[task].append((float(np.linalg.norm(pred[-1, ws] - demo[-1, ws])),
+                               float(np.linalg.norm(demo[-1, ws] - now)), float(np.linalg.norm(pred[-1, ws] - now))))
     print(f"{'task':16s} {'chunks':>6s} {'end error cm':>12s} {'demo moved cm':>13s} {'chunk moved cm':>14s}")
     for t in tasks:
         if rows[t]:

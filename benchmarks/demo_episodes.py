@@ -1,0 +1,55 @@
+"""What the policy-diagnosis benchmarks share: a checkpoint with its transform, and demonstration
+episodes per task read through the trainer's own loader (so they see exactly what training saw)."""
+
+from __future__ import annotations
+
+import glob
+from collections import defaultdict
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def load_policy(checkpoint: str) -> tuple[Any, Any, Any, Any]:
+    """(model in eval mode, transform, config, SampleAssembler) of a checkpoint directory."""
+    from services.policy.model import load_checkpoint
+    from services.trainer.episodes import SampleAssembler
+
+    ck = load_checkpoint(checkpoint, with_world_model=False)
+    return ck.model.eval(), ck.transform, ck.config, SampleAssembler(ck.config)
+
+
+def demo_episodes(pattern: str, tasks: list[str] | None, cameras: tuple[str, ...],
+                  per_task: int | None = None) -> Iterator[tuple[str, Any]]:
+    """(task, LoadedEpisode) for the shards matching ``pattern``, at most ``per_task`` per task."""
+    from services.trainer.episodes import index_shard, load_episode
+
+    seen: dict[str, int] = defaultdict(int)
+    for shard in sorted(glob.glob(pattern)):
+        for entry in index_shard(shard).episodes:
+            if (tasks is not None and entry.task not in tasks) or (per_task is not None and seen[entry.task] >= per_task):
+                continue
+            seen[entry.task] += 1
+            yield entry.task, load_episode(shard, entry, cameras)
+
+
+def instructed_wrist(le: Any) -> slice:
+    """The 48-D slice of the wrist position of the hand the episode's instruction names (right if none)."""
+    from shared.layout import HAND_SLICES
+
+    return HAND_SLICES["left" if "left hand" in le.ep.instructions[0].lower() else "right"].wrist_pos
+
+
+def observation(tf: Any, sample: dict[str, Any]) -> dict[str, Any]:
+    """The transform's inference item for a training sample (its targets and label dropped)."""
+    return tf({k: v for k, v in sample.items() if k not in ("actions", "action_mask", "delay", "act_point")})
+
+
+def deterministic_chunk(model: Any, tf: Any, item: dict[str, Any], point: torch.Tensor | None = None) -> np.ndarray:
+    """The absolute chunk (h, 48) in the current camera frame, sampled from zero initial noise."""
+    h = model.config.inputs.chunk_horizon
+    with torch.no_grad():
+        a = model.sample_actions(tf.collate([item]), noise=torch.zeros(1, h, 48), point=point).actions
+    return tf.decode_actions(a[0].numpy(), item["state_t"])
