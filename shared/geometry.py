@@ -210,6 +210,16 @@ def world_from_camera_points(T_c_w: FloatArray, x_cam: FloatArray) -> FloatArray
     return (np.asarray(x_cam, dtype=np.float64) - p) @ R
 
 
+def project_pinhole(p_world: FloatArray, K: FloatArray, T_c_w: FloatArray) -> tuple[float, float, float] | None:
+    """(u, v, depth) of a world point in an OpenCV pinhole camera (pixel centres at integers), or None
+    when it is not in front of the camera. Whether it lands on the image is the caller's to decide."""
+    T_c_w = np.asarray(T_c_w, dtype=np.float64)
+    pc = T_c_w[:3, :3] @ np.asarray(p_world, dtype=np.float64) + T_c_w[:3, 3]
+    if not np.all(np.isfinite(pc)) or pc[2] <= 1e-6:
+        return None
+    return float(K[0, 0] * pc[0] / pc[2] + K[0, 2]), float(K[1, 1] * pc[1] / pc[2] + K[1, 2]), float(pc[2])
+
+
 # ---------------------------------------------------------------------------- hands
 # MediaPipe landmark indices used for the wrist frame and the fingertips.
 MP_WRIST = 0

@@ -128,9 +128,16 @@ def true_point(sim: Any) -> tuple[float, float] | None:
     if p is None:
         return None
     K, T = sim.camera_calibration("head")
-    w, h = sim.image_size or (128, 96)
+    w, h = _image_size(sim)
     uv, ok = act_point_uv(p, T, K, (h, w))
     return (float(uv[0]), float(uv[1])) if ok else None
+
+
+def _image_size(sim: Any) -> tuple[int, int]:
+    """(width, height) the simulator's cameras render at (its default when none is configured)."""
+    from services.simulator.robot_mjcf import DEFAULT_IMAGE_SIZE
+
+    return tuple(sim.image_size or DEFAULT_IMAGE_SIZE)  # type: ignore[return-value]
 
 
 def pointer_error_px(sim: Any, point: Sequence[float]) -> float | None:
@@ -143,7 +150,7 @@ def pointer_error_px(sim: Any, point: Sequence[float]) -> float | None:
     uv = true_point(sim)
     if uv is None:
         return None
-    w, h = sim.image_size or (128, 96)
+    w, h = _image_size(sim)
     return float(np.hypot((point[0] - uv[0]) * w, (point[1] - uv[1]) * h))
 
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.geometry import project_pinhole
 from shared.points import format_point
 
 #: Where to point for the object the instruction is about, per task goal key (else the target's centre).
@@ -28,13 +29,17 @@ CONTACT_KEYS: tuple[str, ...] = ("handle_pos", "press_point", "lid_edge")
 OCCLUSION_MARGIN = 0.03
 
 
+def contact_point(goal: dict[str, Any]) -> Any:
+    """The goal's point of contact (handle, press point, lid edge), or None: the object's centre is it."""
+    return next((goal[k] for k in CONTACT_KEYS if k in goal), None)
+
+
 def act_point(task: Any, world: Any) -> np.ndarray | None:
     """World point where the named hand should act now: the goal's contact point (handle, button, lid edge)
     or the target's centre; None for tasks without a single target. The same choice as the first
     question of :func:`scene_questions`, read from the live task so a recorder can log it every frame.
     """
-    goal = task.goal(world) or {}
-    contact = next((goal[k] for k in CONTACT_KEYS if k in goal), None)
+    contact = contact_point(task.goal(world) or {})
     if contact is not None:
         return np.asarray(contact, dtype=np.float64)
     target = task.roles().get("target")
@@ -49,16 +54,15 @@ def project(p_world: Sequence[float], K: np.ndarray, T_c_w: np.ndarray, width: i
     (``services/simulator/cameras.py``), so pixel u covers [u - 0.5, u + 0.5) and maps to (u + 0.5) / W.
     ``extent``: how far the visible surface may lie in front of the point (an object's centre is inside it).
     """
-    pc = T_c_w[:3, :3] @ np.asarray(p_world, float) + T_c_w[:3, 3]
-    if pc[2] <= 1e-6:
+    uvz = project_pinhole(p_world, K, T_c_w)
+    if uvz is None:
         return None
-    u = K[0, 0] * pc[0] / pc[2] + K[0, 2]
-    v = K[1, 1] * pc[1] / pc[2] + K[1, 2]
+    u, v, z = uvz
     if not (-0.5 <= u < width - 0.5 and -0.5 <= v < height - 0.5):
         return None
     if depth is not None:
         d = float(depth[int(round(v)), int(round(u))])
-        if 0.0 < d < pc[2] - OCCLUSION_MARGIN - extent:
+        if 0.0 < d < z - OCCLUSION_MARGIN - extent:
             return None
     return int(round((u + 0.5) / width * 1000)), int(round((v + 0.5) / height * 1000))
 
@@ -85,7 +89,7 @@ def scene_questions(priv: dict[str, Any], instruction: str, rng: np.random.Gener
 
     target = roles.get("target")
     first = f"instruction: {instruction}\nPoint to where the hand should act."
-    contact = next((goal[k] for k in CONTACT_KEYS if k in goal), None)
+    contact = contact_point(goal)
     if contact is not None:
         out.append((first, str(target), contact, 0.0))
     elif target in objects:

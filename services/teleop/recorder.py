@@ -186,10 +186,9 @@ class EpisodeRecorder:
             f = frames.get(cam)
             cams[cam] = (f.rgb, f.depth, f.T_c_w) if f is not None else (None, None, sim.camera_calibration(cam)[1])
         js = sim.joint_state()
-        point = sim.act_point() if hasattr(sim, "act_point") else None
         self.add_row(int(round(t * 1e9)), cams, sim.hand_state(),
                      change_frame(view.command_state, invert_transform(stack.T_c_w)), js.position, js.velocity, cmd,
-                     bool(out.intervention), getattr(out.mode, "value", str(out.mode)), act_point=point)
+                     bool(out.intervention), getattr(out.mode, "value", str(out.mode)), act_point=sim.act_point())
 
     def add_row(self, t_ns: int, cams: dict[str, tuple[Any, Any, np.ndarray]], state_world: np.ndarray,
                 command_world: np.ndarray, q: np.ndarray, qd: np.ndarray, q_target: np.ndarray, intervention: bool,

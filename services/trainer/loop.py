@@ -354,9 +354,7 @@ class Trainer:
             gc.collect()
             gc.freeze()  # the long-lived setup objects are never scanned again
             gc.disable()
-        window = {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0, "flops_total": 0.0,
-                  "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0, "digests": [], "point": 0.0,
-                  "extra": {}}
+        window = self._new_window()
         last: dict[str, Any] = {}
         last_ckpt = None
         try:
@@ -415,9 +413,7 @@ class Trainer:
                     gc.collect(1)
                 if self.step % cfg.log.every == 0 or self.step == o.steps:
                     last = self._log(window, lrs, gnorm_f, frozen, all_reduce_mean)
-                    window = {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0,
-                              "flops_total": 0.0, "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0,
-                              "digests": [], "point": 0.0, "extra": {}}
+                    window = self._new_window()
                 self.sink.advance()
                 stop = self._stop_requested()
                 if self.step % cfg.checkpoint.every == 0 or self.step == o.steps or stop:
@@ -439,6 +435,12 @@ class Trainer:
         if info.is_main and not interrupted:
             (self.run_dir / "final").write_text(str(final))
         return TrainResult(self.run_dir, final, self.step, last, interrupted)
+
+    def _new_window(self) -> dict[str, Any]:
+        """The sums one logging window accumulates (reset after every log line)."""
+        return {"t0": time.perf_counter(), "wait": self.feed.wait_s, "tokens": 0.0, "flops": 0.0, "flops_total": 0.0,
+                "samples": 0, "sums": torch.zeros(5, dtype=torch.float64), "steps": 0, "digests": [], "point": 0.0,
+                "extra": {}}
 
     def _log(self, w: dict[str, Any], lrs: dict[str, float], gnorm: float, frozen: bool, reduce) -> dict[str, Any]:
         info = self.info

@@ -54,6 +54,7 @@ from services.policy.model.config import (
     EgoSteerConfig,
 )
 from services.policy.model.tokenizer import special_token_ids
+from shared.geometry import project_pinhole
 from shared.layout import ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -163,13 +164,11 @@ def act_point_uv(p_ref: Any, T_cam_ref: NDArray, K: NDArray, raw_hw: tuple[int, 
     """Normalised image coordinates ((u + 0.5) / W, (v + 0.5) / H) of a reference-frame point in the head
     camera (OpenCV pinhole, pixel centres at integers), and whether it is in front and on the image."""
     p = np.asarray(p_ref, dtype=np.float64).reshape(-1)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        return np.zeros(2, np.float32), False
-    pc = T_cam_ref[:3, :3] @ p + T_cam_ref[:3, 3]
-    if pc[2] <= 1e-6:
+    uvz = project_pinhole(p, K, T_cam_ref) if p.shape == (3,) else None
+    if uvz is None:
         return np.zeros(2, np.float32), False
     h, w = raw_hw
-    uv = np.array([(K[0, 0] * pc[0] / pc[2] + K[0, 2] + 0.5) / w, (K[1, 1] * pc[1] / pc[2] + K[1, 2] + 0.5) / h])
+    uv = np.array([(uvz[0] + 0.5) / w, (uvz[1] + 0.5) / h])
     ok = bool(np.all((uv >= 0.0) & (uv < 1.0)))
     return (uv if ok else np.zeros(2)).astype(np.float32), ok
 
