@@ -31,7 +31,7 @@ from services.trainer.config import ConfigError, TrainConfig, load_config, valid
 
 log = logging.getLogger("egosteer.trainer")
 #: compute_loss metrics logged as they come (window means): the act-point pointer's loss, accuracy, error
-EXTRA_METRICS = ("loss/act_point", "act_point/")
+EXTRA_METRICS = ("loss/act_point", "loss/act_depth", "act_point/")
 
 
 @dataclass
@@ -119,7 +119,7 @@ def build_run_model(cfg: TrainConfig, model_cfg: Any, device: torch.device):
             state = {**{k: v for k, v in model.state_dict().items() if k.startswith("world_model.")},
                      **src.model.state_dict()}
         missing, unexpected = model.load_state_dict(state, strict=False)
-        fresh = ("backbone.point_head.", "action_expert.point_embed.")
+        fresh = ("backbone.point_head.", "action_expert.point_embed.", "point_depth.", "action_expert.reach_embed.")
         for prefix in fresh:  # a pointer head or act-point embedding added now starts from its initialisation
             if any(k.startswith(prefix) for k in missing):
                 log.info("init checkpoint %s has no %s: it starts fresh", cfg.init.checkpoint, prefix.rstrip("."))

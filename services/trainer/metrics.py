@@ -63,7 +63,7 @@ class MetricsSink:
         rec = {"step": step, "time": time.time(), **record}
         if self._file is not None:
             self._file.write(json.dumps(rec, default=_json_default) + "\n")
-        short = {k: record[k] for k in ("loss", "act_point/acc", "samples_per_s", "mfu") if k in record}
+        short = {k: record[k] for k in ("loss", "act_point/acc", "loss/act_depth", "samples_per_s", "mfu") if k in record}
         if self._bar is not None and not self._plain:
             self._bar.set_postfix({k: f"{v:.4g}" for k, v in short.items()}, refresh=False)
         elif self._plain:

@@ -22,7 +22,8 @@ from torch import nn
 
 from services.trainer.config import GROUPS, OptimConfig
 
-NEW_BACKBONE_PARTS = ("backbone.proprio_encoder.", "backbone.proprio_mask_token")
+#: parts new to the pretrained backbone: they learn at the expert's rate from the first step
+NEW_BACKBONE_PARTS = ("backbone.proprio_encoder.", "backbone.proprio_mask_token", "point_depth.")
 
 
 def module_group(name: str) -> str:

@@ -135,9 +135,9 @@ def test_training_loss_teaches_the_pointer_and_conditions_on_the_label():
     got = {}
     orig = model.action_expert.forward
 
-    def spy(x, eta, kv, point=None):
+    def spy(x, eta, kv, point=None, reach=None):
         got["point"] = point.detach().clone()
-        return orig(x, eta, kv, point)
+        return orig(x, eta, kv, point, reach)
 
     model.action_expert.forward = spy
     out = model.compute_loss(batch, generator=torch.Generator().manual_seed(0))

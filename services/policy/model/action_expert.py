@@ -9,7 +9,9 @@ positions that continue after the backbone prompt (interleaved MRoPE, text-like 
 
 With ``act_point.enabled`` the point where the hand should act (normalised head-camera coordinates,
 from the backbone's pointer) is Fourier-embedded and added to that conditioning, zero-initialised so
-a checkpoint trained without it starts out unchanged.
+a checkpoint trained without it starts out unchanged. With ``act_point.reach`` the same point, seen
+from each wrist (:mod:`services.policy.model.reach`), is embedded too and added both to the
+conditioning and to every action token, again from zero.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from torch import nn
 from services.policy.model.backbone import BackboneOutput
 from services.policy.model.config import EgoSteerConfig
 from services.policy.model.layers import ExpertRotary, JointAttention, SwiGLU, sinusoidal_embedding, text_positions
+from services.policy.model.reach import ReachEmbedding
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -89,6 +92,7 @@ class ActionExpert(nn.Module):
         self.rotary = ExpertRotary(qwen_text_config)
         ap = config.act_point
         self.point_embed = PointEmbedding(D, ap.fourier_bands) if ap.enabled else None
+        self.reach_embed = ReachEmbedding(D) if ap.enabled and ap.reach else None
         self.init_weights()
 
     def init_weights(self) -> None:
@@ -114,11 +118,15 @@ class ActionExpert(nn.Module):
         if self.point_embed is not None:
             nn.init.zeros_(self.point_embed.mlp[-1].weight)
             nn.init.zeros_(self.point_embed.mlp[-1].bias)
+        if self.reach_embed is not None:
+            nn.init.zeros_(self.reach_embed.mlp[-1].weight)
+            nn.init.zeros_(self.reach_embed.mlp[-1].bias)
 
     def forward(self, noisy_actions: torch.Tensor, eta: torch.Tensor, kv: BackboneOutput,
-                point: torch.Tensor | None = None) -> torch.Tensor:
+                point: torch.Tensor | None = None, reach: torch.Tensor | None = None) -> torch.Tensor:
         """Velocity (B, h, 48) for noisy actions (B, h, 48) at per-token times eta (B, h) in [0, 1];
-        ``point`` (B, 2): where the hand should act (required with ``act_point.enabled``)."""
+        ``point`` (B, 2): where the hand should act (required with ``act_point.enabled``); ``reach``
+        (B, 14): :func:`~services.policy.model.reach.reach_features` of it (with ``act_point.reach``)."""
         B, h, _ = noisy_actions.shape
         if kv.batch_size != B:
             raise ValueError(f"backbone batch {kv.batch_size} != action batch {B}")
@@ -129,6 +137,11 @@ class ActionExpert(nn.Module):
             if point is None:
                 raise ValueError("this action expert is conditioned on the act point: pass point (B, 2)")
             c = c + self.point_embed(point).to(dtype)[:, None, :]
+        if self.reach_embed is not None:
+            if reach is None:
+                raise ValueError("this action expert is conditioned on the reach: pass reach (B, 14)")
+            e = self.reach_embed(reach).to(dtype)[:, None, :]
+            c, x = c + e, x + e
         rope = self.rotary(x, text_positions(kv.next_position, h))
         for blk, layer in zip(self.blocks, self.layer_map):
             x = blk(x, c, rope, kv.keys[layer], kv.values[layer], kv.key_mask)

@@ -254,6 +254,14 @@ class ActPointConfig:
     loss_weight: float = 0.2
     teacher_p: float = 0.5
     fourier_bands: int = 6
+    #: also give the expert the point in each wrist's frame (:mod:`services.policy.model.reach`): the
+    #: pointer's cell, back-projected with a depth the policy predicts for it. Why: the image-space
+    #: point alone was ignored (session 15: a 12 cm shift of it moved the chunk by 0.02 cm).
+    reach: bool = False
+    #: weight of the depth head's L1 loss on log depth at the labelled cell
+    depth_loss_weight: float = 1.0
+    #: length unit of the reach features (m)
+    reach_scale_m: float = 0.25
 
 
 @dataclass
@@ -302,6 +310,10 @@ class EgoSteerConfig:
                 raise ValueError("act_point.enabled points in the head camera, which is not in inputs.cameras")
             if not 0.0 <= ap.teacher_p <= 1.0:
                 raise ValueError("act_point.teacher_p must be in [0, 1]")
+        if ap.reach and not ap.enabled:
+            raise ValueError("act_point.reach back-projects the act point: set act_point.enabled")
+        if ap.reach_scale_m <= 0 or ap.depth_loss_weight < 0:
+            raise ValueError("act_point.reach_scale_m must be > 0 and depth_loss_weight >= 0")
         return self
 
     def to_dict(self) -> dict[str, Any]:

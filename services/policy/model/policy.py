@@ -23,6 +23,9 @@ Batch keys (B samples, L prompt tokens, n_cam cameras, k history frames, h = 32,
 ``wm_camera_valid``    (B, n_cam) bool        cameras with a world-model target
 ``point_uv``           (B, 2) float           act point label, normalised head-camera (u, v)
 ``point_valid``        (B,) bool              the sample has an act point label on the image
+``point_xyz``          (B, 3) float           the act point label in the camera frame c_t (m)
+``head_k``             (B, 4) float           head intrinsics normalised to the image (act_point.reach)
+``state_t``            (B, 48)                current state in c_t, unnormalised (act_point.reach)
 =====================  =====================  ===============================================
 """
 
@@ -72,6 +75,9 @@ class EgoSteerPolicy(nn.Module):
         text_cfg = self.backbone.text_config
         self.action_expert = ActionExpert(config, text_cfg)
         self.world_model = WorldModelExpert(config, text_cfg) if config.world_model.enabled else None
+        ap = config.act_point
+        # log depth (m) of every head-camera cell, read at the pointer's cell (act_point.reach)
+        self.point_depth = nn.Linear(config.backbone.hidden_size, 1) if ap.enabled and ap.reach else None
 
     # ------------------------------------------------------------------ shared
     @property
@@ -98,10 +104,10 @@ class EgoSteerPolicy(nn.Module):
         unit = b.patch_size * b.spatial_merge_size
         return i.image_height // unit, i.image_width // unit
 
-    def point_logits(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, rows*cols) pointer scores over the head camera's current-frame tokens, queried by the
-        prompt's last token (which has seen the frames, the state and the instruction), and (B,) whether
-        the sample has a head camera at all (without one its scores are zeros: no point to find)."""
+    def _head_tokens(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(query (B, D): the prompt's last state, keys (B, n, D): the head camera's current-frame
+        merged tokens, has_head (B,)); samples without a head camera get arbitrary keys."""
         if kv.hidden_states is None or self.backbone.point_head is None:
             raise ValueError("act point needs the backbone's hidden states and its pointer head")
         cfg = self.config
@@ -123,14 +129,47 @@ class EgoSteerPolicy(nn.Module):
         has_head = present[:, c]
         pos = torch.where(has_head[:, None], pos, torch.zeros_like(pos))  # any real position; masked below
         keys = h[torch.arange(B, device=h.device)[:, None], pos]
+        return query, keys, has_head
+
+    def point_logits(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, rows*cols) pointer scores over the head camera's current-frame tokens, queried by the
+        prompt's last token (which has seen the frames, the state and the instruction), and (B,) whether
+        the sample has a head camera at all (without one its scores are zeros: no point to find)."""
+        query, keys, has_head = self._head_tokens(kv, batch)
         logits = self.backbone.point_head(query, keys).float()
         return logits.masked_fill(~has_head[:, None], 0.0), has_head
 
     def act_point(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(pointer logits, (B, 2) estimated point; the image centre for samples without a head camera)."""
-        logits, has_head = self.point_logits(kv, batch)
+        return self._pointer(kv, batch)[:2]
+
+    def _pointer(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(logits, estimated point, (B, n) log depth of every cell or None without ``act_point.reach``)."""
+        query, keys, has_head = self._head_tokens(kv, batch)
+        logits = self.backbone.point_head(query, keys).float().masked_fill(~has_head[:, None], 0.0)
         est = self.point_estimate(logits.detach())
-        return logits, torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
+        est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
+        log_depth = self.point_depth(keys).squeeze(-1).float() if self.point_depth is not None else None
+        return logits, est, log_depth
+
+    def reach_of(self, uv: torch.Tensor, log_depth: torch.Tensor, batch: dict[str, torch.Tensor],
+                 xyz: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 14) reach features of normalised points ``uv`` (B, 2) at the depth the head predicts for
+        their cells, or of camera-frame points ``xyz`` (B, 3) where given (rows with NaN fall back)."""
+        missing = [k for k in ("head_k", "state_t") if k not in batch]
+        if missing:
+            raise KeyError(f"act_point.reach needs {missing} in the batch (the transform writes them)")
+        from services.policy.model.reach import backproject, reach_features
+
+        depth = log_depth.detach().gather(1, self.point_cell(uv)[:, None]).squeeze(1).exp()
+        head_k = batch["head_k"].to(self.device).float()
+        known = head_k[:, 0] > 0  # no head camera: no point to reach for, the features are zero
+        p = backproject(uv, depth, torch.where(known[:, None], head_k, torch.ones_like(head_k)))
+        if xyz is not None:
+            p = torch.where(torch.isfinite(xyz).all(1, keepdim=True), xyz.float(), p)
+        feats = reach_features(p, batch["state_t"].to(self.device), self.config.act_point.reach_scale_m)
+        return torch.where(known[:, None], feats, torch.zeros_like(feats))
 
     def point_cell(self, uv: torch.Tensor) -> torch.Tensor:
         """(B,) index of the grid cell that holds each normalised point."""
@@ -184,14 +223,15 @@ class EgoSteerPolicy(nn.Module):
             delay = sample_delay(B, fcfg.train_max_delay, device=actions.device, generator=generator)
         delay = delay.to(actions.device).long()
         n = fcfg.num_noise_samples
-        point, l_point, point_metrics = self._training_point(kv, batch, generator)
+        point, reach, l_point, point_metrics = self._training_point(kv, batch, generator)
         kv_n = kv.repeat_interleave(n)
         a_n = actions.repeat_interleave(n, dim=0)
         d_n = delay.repeat_interleave(n, dim=0)
         noise = torch.randn(a_n.shape, device=a_n.device, generator=generator, dtype=a_n.dtype)
         eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
         x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
-        v = self.action_expert(x, eta_tok, kv_n, None if point is None else point.repeat_interleave(n, dim=0))
+        rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
+        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach))
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
         l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n, self._cfm_dim_weights())
@@ -211,7 +251,7 @@ class EgoSteerPolicy(nn.Module):
                 l_wm = world_model_loss(pred, target.to(pred.device), valid, self.config.world_model.loss_reduction)
         total = l_cfm if l_wm is None else l_cfm + self.config.world_model.loss_weight * l_wm
         if l_point is not None:
-            total = total + self.config.act_point.loss_weight * l_point
+            total = total + l_point
         metrics = {"loss/cfm": float(l_cfm.detach()), **point_metrics}
         if l_wm is not None:
             metrics["loss/wm"] = float(l_wm.detach())
@@ -230,26 +270,42 @@ class EgoSteerPolicy(nn.Module):
         return d
 
     def _training_point(self, kv: BackboneOutput, batch: dict[str, torch.Tensor], generator: torch.Generator | None
-                        ) -> tuple[torch.Tensor | None, torch.Tensor | None, dict[str, float]]:
-        """(point to condition on, pointer cross-entropy or None, metrics) of a training batch."""
+                        ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, dict[str, float]]:
+        """(point to condition on, its reach features or None, weighted pointer (+ depth) loss or None, metrics)
+        of a training batch. With probability ``teacher_p`` a labelled sample is conditioned on its
+        label (the exact 3-D point for the reach), otherwise on the policy's own estimate."""
         ap = self.config.act_point
         if not ap.enabled:
-            return None, None, {}
-        logits, est = self.act_point(kv, batch)
+            return None, None, None, {}
+        logits, est, log_depth = self._pointer(kv, batch)
         if "point_uv" not in batch:
-            return est, None, {}
+            reach = self.reach_of(est, log_depth, batch) if log_depth is not None else None
+            return est, reach, None, {}
         uv = batch["point_uv"].to(self.device).float()
         valid = batch["point_valid"].to(self.device).bool()
         teach = valid & (torch.rand(valid.shape, device=self.device, generator=generator) < ap.teacher_p)
         point = torch.where(teach[:, None], uv, est)
+        reach = None
+        if log_depth is not None:
+            if "point_xyz" not in batch:
+                raise KeyError("act_point.reach trains on 'point_xyz' (the transform writes it)")
+            xyz = batch["point_xyz"].to(self.device).float()
+            reach = self.reach_of(point, log_depth, batch, torch.where(teach[:, None], xyz, float("nan")))
         if not bool(valid.any()):
-            return point, None, {}
+            return point, reach, None, {}
         target = self.point_cell(uv[valid])
-        loss = torch.nn.functional.cross_entropy(logits[valid], target)
+        ce = torch.nn.functional.cross_entropy(logits[valid], target)
+        loss = ap.loss_weight * ce
         acc = (logits[valid].argmax(1) == target).float().mean()
         err = (est[valid] - uv[valid]).norm(dim=1).mean()
-        return point, loss, {"loss/act_point": float(loss.detach()), "act_point/acc": float(acc),
-                             "act_point/err": float(err)}
+        metrics = {"loss/act_point": float(ce.detach()), "act_point/acc": float(acc), "act_point/err": float(err)}
+        if log_depth is not None:
+            z = batch["point_xyz"].to(self.device).float()[valid, 2].clamp_min(1e-3)
+            pred = log_depth[valid].gather(1, target[:, None]).squeeze(1)
+            l_depth = (pred - z.log()).abs().mean()
+            loss = loss + ap.depth_loss_weight * l_depth
+            metrics["loss/act_depth"] = float(l_depth.detach())
+        return point, reach, loss, metrics
 
     def vlm_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Next-token loss on a VLM co-training batch (``input_ids``, ``attention_mask``, ``labels``,
@@ -302,10 +358,12 @@ class EgoSteerPolicy(nn.Module):
         B = kv.batch_size
         if point is not None and not self.config.act_point.enabled:
             raise ValueError("this checkpoint has no act point (act_point.enabled is false)")
-        if point is not None:
-            point = point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
-        elif self.config.act_point.enabled:
-            point = self.act_point(kv, batch)[1]
+        reach = None
+        if self.config.act_point.enabled:
+            _, est, log_depth = self._pointer(kv, batch)
+            point = est if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
+            if log_depth is not None:
+                reach = self.reach_of(point, log_depth, {k: v for k, v in batch.items() if k in ("head_k", "state_t")})
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
@@ -316,7 +374,7 @@ class EgoSteerPolicy(nn.Module):
                 prefix = prefix[None].expand(B, -1, -1)
 
         def velocity(x: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-            return self.action_expert(x.to(dtype), eta.to(dtype), kv, point).float()
+            return self.action_expert(x.to(dtype), eta.to(dtype), kv, point, reach).float()
 
         out = euler_sample(velocity, noise, prefix, delay, steps)
         _sync(dev)

@@ -26,8 +26,10 @@ training: ``actions`` (h, 48) absolute future states t..t+h-1 in the reference f
 ``action_mask`` (h,) bool, ``future_images`` {cam: (H, W, 3) uint8} frame t+h-1, ``camera_motion``
 {cam: (4, 4)} = T_c_w(t) @ inv(T_c_w(t+h-1)) (see :func:`relative_camera_motion`), optional ``delay``,
 optional ``act_point`` (3,) the point the hand should act at, in the reference frame: it becomes
-``point_uv`` (2,) normalised head-camera coordinates and ``point_valid`` (the policy's pointer label,
-:class:`~services.policy.model.config.ActPointConfig`); every training sample carries both keys.
+``point_uv`` (2,) normalised head-camera coordinates, ``point_valid`` and ``point_xyz`` (3,) the point
+in c_t (the policy's pointer label, :class:`~services.policy.model.config.ActPointConfig`); every
+training sample carries the three keys, and every sample ``head_k``, the head camera's normalised
+intrinsics (zeros without a head camera; :mod:`services.policy.model.reach`).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from services.policy.model.config import (
     VISION_START_TOKEN,
     EgoSteerConfig,
 )
+from services.policy.model.reach import normalised_intrinsics
 from services.policy.model.tokenizer import special_token_ids
 from shared.geometry import project_pinhole
 from shared.layout import ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
@@ -375,14 +378,21 @@ class EgoSteerTransform:
             "camera_present": present,
             "proprio": self.norm_stats.normalize_state(states_c).astype(np.float32),
             "state_t": state_t,
+            "head_k": np.zeros(4, np.float32),
         }
+        has_head = images.get("head") is not None and "head" in intr
+        if has_head:
+            out["head_k"] = normalised_intrinsics(intr["head"], np.asarray(images["head"]).shape[1:3])
         if "actions" in sample and sample["actions"] is not None:
             out.update(self._training_targets(sample, T, state_t))
-            uv, ok = np.zeros(2, np.float32), False
-            if sample.get("act_point") is not None and "head" in images and "head" in intr:
+            uv, ok, xyz = np.zeros(2, np.float32), False, np.zeros(3, np.float32)
+            if sample.get("act_point") is not None and has_head:
                 uv, ok = act_point_uv(sample["act_point"], T, np.asarray(intr["head"], np.float64),
                                       np.asarray(images["head"]).shape[1:3])
-            out["point_uv"], out["point_valid"] = uv, np.bool_(ok)
+                if ok:
+                    p = np.asarray(sample["act_point"], dtype=np.float64).reshape(3)
+                    xyz = (T[:3, :3] @ p + T[:3, 3]).astype(np.float32)
+            out["point_uv"], out["point_valid"], out["point_xyz"] = uv, np.bool_(ok), xyz
         return out
 
     def _training_targets(self, sample: Mapping[str, Any], T: NDArray, state_t: NDArray) -> dict[str, Any]:

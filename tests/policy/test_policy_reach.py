@@ -1,0 +1,163 @@
+"""The reach (config ``act_point.reach``): the act point back-projected and seen from each wrist."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policy_helpers import randomize_zero_init, raw_sample
+from services.policy.model import build_model, get_config
+from services.policy.model.preprocess import act_point_uv, default_transform
+from services.policy.model.reach import (
+    backproject,
+    normalised_intrinsics,
+    reach_features,
+    reach_vectors,
+    rot6d_to_matrix_torch,
+)
+from shared.geometry import matrix_to_rot6d, rot6d_to_matrix
+from shared.layout import HAND_SLICES, to_relative
+
+
+def _cfg(teacher_p: float = 0.5):
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    cfg.world_model.enabled = False
+    cfg.backbone.point_head_dim = 16
+    cfg.act_point.enabled = True
+    cfg.act_point.reach = True
+    cfg.act_point.teacher_p = teacher_p
+    return cfg.validate()
+
+
+def _random_rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def test_reach_vector_is_the_relative_action_that_puts_the_wrist_on_the_point():
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        state = rng.normal(size=48) * 0.2
+        for hs in HAND_SLICES.values():
+            state[hs.wrist_rot6d] = matrix_to_rot6d(_random_rotation(rng))
+        p = rng.uniform(-0.5, 0.5, 3)
+        r = reach_vectors(torch.tensor(p)[None], torch.tensor(state)[None])[0].numpy()
+        for i, hs in enumerate(HAND_SLICES.values()):
+            future = state.copy()
+            future[hs.wrist_pos] = p
+            want = to_relative(state, future[None])[0, hs.wrist_pos]
+            np.testing.assert_allclose(r[i], want, atol=1e-5)
+    d6 = rng.normal(size=(4, 6))
+    np.testing.assert_allclose(rot6d_to_matrix_torch(torch.tensor(d6)).numpy(), rot6d_to_matrix(d6), atol=1e-6)
+
+
+def test_backprojection_inverts_the_pointer_label():
+    rng = np.random.default_rng(1)
+    K = np.array([[150.0, 0, 70.2], [0, 140.0, 41.3], [0, 0, 1]])
+    hw = (96, 128)
+    hk = torch.tensor(normalised_intrinsics(K, hw))[None]
+    for _ in range(20):
+        p = rng.uniform([-0.2, -0.1, 0.4], [0.2, 0.1, 1.2])
+        uv, ok = act_point_uv(p, np.eye(4), K, hw)
+        assert ok
+        back = backproject(torch.tensor(uv)[None], torch.tensor([p[2]]), hk)[0].numpy()
+        np.testing.assert_allclose(back, p, atol=1e-5)
+
+
+def test_transform_writes_the_intrinsics_and_the_3d_label():
+    cfg = _cfg()
+    tf = default_transform(cfg)
+    rng = np.random.default_rng(2)
+    s = raw_sample(cfg, rng)
+    T = np.eye(4)
+    T[:3, 3] = [0.01, 0.02, 0.03]
+    s["T_cam_ref"] = T
+    s["act_point"] = np.array([0.05, -0.02, 0.5])
+    out = tf(s, train=True, rng=rng)
+    # raw_sample: f = 100, principal point at the centre of a 128 x 96 frame
+    np.testing.assert_allclose(out["head_k"], [100 / 128, 100 / 96, 64.5 / 128, 48.5 / 96], atol=1e-6)
+    np.testing.assert_allclose(out["point_xyz"], [0.06, 0.0, 0.53], atol=1e-6)
+    chest_only = tf(raw_sample(cfg, rng, cameras=("chest",), training=False))
+    assert np.all(chest_only["head_k"] == 0), "no head camera: no intrinsics"
+    assert "point_xyz" not in chest_only
+
+
+def test_training_conditions_on_the_labelled_point_and_teaches_the_depth():
+    cfg = _cfg(teacher_p=1.0)
+    tf = default_transform(cfg)
+    model = build_model(cfg, seed=0).train()
+    randomize_zero_init(model)
+    rng = np.random.default_rng(3)
+    s = raw_sample(cfg, rng)
+    s["act_point"] = np.array([0.05, -0.02, 0.5])
+    batch = tf.collate([tf(s, train=True, rng=rng),
+                        tf(raw_sample(cfg, rng, cameras=("chest",)), train=True, rng=rng)])
+    got = {}
+    orig = model.action_expert.forward
+
+    def spy(x, eta, kv, point=None, reach=None):
+        got["reach"] = reach.detach().clone()
+        return orig(x, eta, kv, point, reach)
+
+    model.action_expert.forward = spy
+    out = model.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    n = cfg.flow.num_noise_samples
+    want = reach_features(torch.tensor([[0.05, -0.02, 0.5]]), batch["state_t"][:1], cfg.act_point.reach_scale_m)
+    assert torch.allclose(got["reach"][:n], want.expand(n, -1), atol=1e-5), "teacher-forced on the 3-D label"
+    assert torch.all(got["reach"][n:] == 0), "no head camera: zero reach features"
+    assert "loss/act_depth" in out.metrics and np.isfinite(float(out.loss.detach()))
+    out.loss.backward()
+    assert model.point_depth.weight.grad.abs().sum() > 0
+    assert model.action_expert.reach_embed.mlp[0].weight.grad is not None
+
+
+def test_the_depth_head_learns_the_labelled_depth():
+    cfg = _cfg(teacher_p=1.0)
+    tf = default_transform(cfg)
+    torch.manual_seed(0)
+    model = build_model(cfg, seed=0).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    rng = np.random.default_rng(4)
+    losses = []
+    for step in range(60):
+        items = []
+        for _ in range(4):
+            s = raw_sample(cfg, rng, cameras=("head",))
+            s["act_point"] = np.array([0.0, 0.0, 0.7])  # the same depth every time: a bias to learn
+            items.append(tf(s, train=True, rng=rng))
+        out = model.compute_loss(tf.collate(items), generator=torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        out.loss.backward()
+        opt.step()
+        losses.append(out.metrics["loss/act_depth"])
+    assert np.mean(losses[-10:]) < 0.3 * np.mean(losses[:5]), f"depth L1 {losses[:5]} -> {losses[-10:]}"
+
+
+def test_the_reach_steers_the_chunk_where_the_image_point_alone_does_not():
+    cfg = _cfg()
+    tf = default_transform(cfg)
+    model = build_model(cfg, seed=0).eval()
+    randomize_zero_init(model)
+    with torch.no_grad():
+        model.action_expert.reach_embed.mlp[-1].weight.normal_(0, 0.5)
+    rng = np.random.default_rng(5)
+    batch = tf.collate([tf(raw_sample(cfg, rng, training=False))])
+    noise = torch.randn(1, 32, 48, generator=torch.Generator().manual_seed(0))
+    a = model.sample_actions(batch, noise=noise, point=torch.tensor([0.2, 0.3])).actions
+    b = model.sample_actions(batch, noise=noise, point=torch.tensor([0.8, 0.7])).actions
+    assert not torch.allclose(a, b, atol=1e-4), "a different point, a different reach, a different chunk"
+    with torch.no_grad():
+        model.action_expert.reach_embed.mlp[-1].weight.zero_()
+    a0 = model.sample_actions(batch, noise=noise, point=torch.tensor([0.2, 0.3])).actions
+    b0 = model.sample_actions(batch, noise=noise, point=torch.tensor([0.8, 0.7])).actions
+    assert torch.allclose(a0, b0, atol=1e-6), "a zero reach embedding (and point embedding) ignores the point"
+
+
+def test_reach_needs_the_act_point():
+    cfg = get_config("egosteer-tiny")
+    cfg.act_point.reach = True
+    with pytest.raises(ValueError, match="act_point.enabled"):
+        cfg.validate()
