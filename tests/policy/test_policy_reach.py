@@ -161,3 +161,40 @@ def test_reach_needs_the_act_point():
     cfg.act_point.reach = True
     with pytest.raises(ValueError, match="act_point.enabled"):
         cfg.validate()
+
+
+def test_reach_direction_moves_each_wrist_along_its_reach_and_nothing_else():
+    """With only the gain head live (the reach embedding still zero), the velocity is zero except on
+    the wrist positions, where it is the same per-dimension gains times each wrist's unit reach vector
+    whatever the point: the direction comes from the geometry, the network only scales it."""
+    cfg = _cfg()
+    cfg.act_point.reach_direction = True
+    cfg.validate()
+    tf = default_transform(cfg)
+    model = build_model(cfg, seed=0).eval()
+    with torch.no_grad():
+        model.action_expert.reach_gain.weight.normal_(0, 0.5)
+        model.action_expert.reach_gain.bias.normal_(0, 0.5)
+    rng = np.random.default_rng(6)
+    batch = tf.collate([tf(raw_sample(cfg, rng, training=False))])
+    with torch.no_grad():
+        kv = model.encode(batch)
+    gains = []
+    for p in (torch.tensor([[0.1, 0.05, 0.6]]), torch.tensor([[-0.2, 0.1, 0.4]])):
+        reach = reach_features(p, batch["state_t"], cfg.act_point.reach_scale_m)
+        with torch.no_grad():
+            v = model.action_expert(torch.zeros(1, 32, 48), torch.zeros(1, 32), kv, torch.tensor([[0.5, 0.5]]), reach)[0]
+        r = reach_vectors(p, batch["state_t"])[0]
+        others = torch.ones(48, dtype=torch.bool)
+        g = []
+        for i, hs in enumerate(HAND_SLICES.values()):
+            others[hs.wrist_pos] = False
+            g.append(v[:, hs.wrist_pos] / (r[i] / r[i].norm()))
+        assert torch.all(v[:, others] == 0), "only the wrist positions move"
+        gains.append(torch.stack(g))
+    assert gains[0].abs().max() > 0
+    assert torch.allclose(gains[0], gains[1], atol=1e-4), "the same gains along a different direction"
+    with pytest.raises(ValueError, match="reach_direction"):
+        c2 = get_config("egosteer-tiny")
+        c2.act_point.reach_direction = True
+        c2.validate()

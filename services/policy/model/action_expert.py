@@ -11,7 +11,9 @@ With ``act_point.enabled`` the point where the hand should act (normalised head-
 from the backbone's pointer) is Fourier-embedded and added to that conditioning, zero-initialised so
 a checkpoint trained without it starts out unchanged. With ``act_point.reach`` the same point, seen
 from each wrist (:mod:`services.policy.model.reach`), is embedded too and added both to the
-conditioning and to every action token, again from zero.
+conditioning and to every action token, again from zero; with ``act_point.reach_direction`` the
+expert's last hidden state also gives per step and hand three gains along the unit reach vector,
+added to the velocity's wrist-position dimensions (zero-initialised as well).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from torch import nn
 from services.policy.model.backbone import BackboneOutput
 from services.policy.model.config import EgoSteerConfig
 from services.policy.model.layers import ExpertRotary, JointAttention, SwiGLU, sinusoidal_embedding, text_positions
-from services.policy.model.reach import ReachEmbedding
+from services.policy.model.reach import ReachEmbedding, reach_directions
+from shared.layout import HAND_SLICES
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -93,6 +96,7 @@ class ActionExpert(nn.Module):
         ap = config.act_point
         self.point_embed = PointEmbedding(D, ap.fourier_bands) if ap.enabled else None
         self.reach_embed = ReachEmbedding(D) if ap.enabled and ap.reach else None
+        self.reach_gain = nn.Linear(D, 6) if self.reach_embed is not None and ap.reach_direction else None
         self.init_weights()
 
     def init_weights(self) -> None:
@@ -121,6 +125,9 @@ class ActionExpert(nn.Module):
         if self.reach_embed is not None:
             nn.init.zeros_(self.reach_embed.mlp[-1].weight)
             nn.init.zeros_(self.reach_embed.mlp[-1].bias)
+        if self.reach_gain is not None:
+            nn.init.zeros_(self.reach_gain.weight)
+            nn.init.zeros_(self.reach_gain.bias)
 
     def forward(self, noisy_actions: torch.Tensor, eta: torch.Tensor, kv: BackboneOutput,
                 point: torch.Tensor | None = None, reach: torch.Tensor | None = None) -> torch.Tensor:
@@ -146,4 +153,13 @@ class ActionExpert(nn.Module):
         for blk, layer in zip(self.blocks, self.layer_map):
             x = blk(x, c, rope, kv.keys[layer], kv.values[layer], kv.key_mask)
         shift, scale = self.final_modulation(c).chunk(2, dim=-1)
-        return self.action_out(modulate(self.final_norm(x), shift, scale))
+        y = modulate(self.final_norm(x), shift, scale)
+        v = self.action_out(y)
+        if self.reach_gain is None:
+            return v
+        g = self.reach_gain(y).view(B, h, 2, 3)
+        u = reach_directions(reach).to(v.dtype)  # (B, 2, 3)
+        along = torch.zeros_like(v)
+        for i, hand in enumerate(("left", "right")):
+            along[..., HAND_SLICES[hand].wrist_pos] = g[:, :, i] * u[:, None, i]
+        return v + along

@@ -262,6 +262,11 @@ class ActPointConfig:
     depth_loss_weight: float = 1.0
     #: length unit of the reach features (m)
     reach_scale_m: float = 0.25
+    #: with ``reach``: the expert also outputs, per action step and hand, three gains that move the
+    #: wrist along the direction to the point (the velocity's wrist-position dims get ``gain * u``,
+    #: u the unit reach vector in that wrist's frame). Why: the embedding alone learns slowly; this
+    #: way the direction comes from the geometry and the network only says how far, and which hand.
+    reach_direction: bool = False
 
 
 @dataclass
@@ -312,6 +317,8 @@ class EgoSteerConfig:
                 raise ValueError("act_point.teacher_p must be in [0, 1]")
         if ap.reach and not ap.enabled:
             raise ValueError("act_point.reach back-projects the act point: set act_point.enabled")
+        if ap.reach_direction and not ap.reach:
+            raise ValueError("act_point.reach_direction moves along the reach: set act_point.reach")
         if ap.reach_scale_m <= 0 or ap.depth_loss_weight < 0:
             raise ValueError("act_point.reach_scale_m must be > 0 and depth_loss_weight >= 0")
         return self

@@ -72,6 +72,11 @@ def reach_features(point_cam: torch.Tensor, state_t: torch.Tensor, scale_m: floa
     return feats.flatten(1)
 
 
+def reach_directions(feats: torch.Tensor) -> torch.Tensor:
+    """(B, 2, 3) the unit reach vectors of :func:`reach_features` (zero where the features are)."""
+    return feats.view(-1, 2, 7)[..., 4:7]
+
+
 class ReachEmbedding(nn.Module):
     """(B, 14) reach features -> (B, D); the last layer starts at zero so an older expert is unchanged."""
 
