@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -161,3 +162,20 @@ def test_pointer_loss_joins_the_joint_loss_and_its_head_is_saved(run, shard_sets
     assert read_metrics(again.run_dir)[-1]["loss/point"] > 0
     with pytest.raises(ConfigError, match="needs a pointer head"):
         train(base_config(tmp_path / "pt3", {"a": shard_sets["a"]}, **{**over, "model.overrides": {}}))
+
+
+def test_a_run_adds_the_act_point_and_the_reach_to_a_policy_without_them(run, shard_sets, tmp_path):
+    """The pointer head, the depth head, the reach embedding and gains start fresh from an older
+    checkpoint; the depth head learns at the expert's rate (a part new to the backbone)."""
+    from services.policy.model import load_checkpoint
+    from services.trainer.schedule import module_group
+
+    over = {"optim.steps": 2, "init.checkpoint": str(run[0].checkpoint),
+            "model.overrides": {"backbone": {"point_head_dim": 16},
+                                "act_point": {"enabled": True, "reach": True, "reach_direction": True}}}
+    result = train(base_config(tmp_path / "reach", {"a": shard_sets["a"]}, **over))
+    served = load_checkpoint(result.checkpoint)
+    assert served.config.act_point.reach_direction
+    assert served.model.point_depth is not None and served.model.action_expert.reach_gain is not None
+    assert module_group("point_depth.weight") == "action_expert"
+    assert math.isfinite(read_metrics(result.run_dir)[-1]["loss"])
