@@ -48,3 +48,33 @@ def randomize_zero_init(model, std: float = 0.05, seed: int = 0) -> None:
         for name, p in model.named_parameters():
             if any(s in name for s in ("adaLN_modulation", "final_modulation", "action_out")):
                 p.copy_(torch.randn(p.shape, generator=g) * std)
+
+
+def record_expert_conditioning(model) -> dict:
+    """Wrap the action expert's forward so each call's ``point`` and ``reach`` (detached copies, or
+    None) land in the returned dict: what the expert was actually conditioned on."""
+    got: dict = {}
+    orig = model.action_expert.forward
+
+    def spy(x, eta, kv, point=None, reach=None):
+        got["point"] = None if point is None else point.detach().clone()
+        got["reach"] = None if reach is None else reach.detach().clone()
+        return orig(x, eta, kv, point, reach)
+
+    model.action_expert.forward = spy
+    return got
+
+
+def act_point_config(enabled: bool = True, teacher_p: float = 0.5, reach: bool = False):
+    """egosteer-tiny with a 16-d pointer head and the act point (and optionally the reach), no world
+    model, trained delays up to 5."""
+    from services.policy.model import get_config
+
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    cfg.world_model.enabled = False
+    cfg.backbone.point_head_dim = 16
+    cfg.act_point.enabled = enabled
+    cfg.act_point.reach = reach
+    cfg.act_point.teacher_p = teacher_p
+    return cfg.validate()

@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from policy_helpers import randomize_zero_init, raw_sample
-from services.policy.model import build_model, get_config
+from policy_helpers import act_point_config, randomize_zero_init, raw_sample, record_expert_conditioning
+from services.policy.model import build_model
 from services.policy.model.preprocess import act_point_uv, default_transform
 from services.simulator.grounding import project
 
 
 def _cfg(enabled: bool = True, teacher_p: float = 0.5):
-    cfg = get_config("egosteer-tiny")
-    cfg.flow.train_max_delay = 5
-    cfg.world_model.enabled = False
-    cfg.backbone.point_head_dim = 16
-    cfg.act_point.enabled = enabled
-    cfg.act_point.teacher_p = teacher_p
-    return cfg.validate()
+    return act_point_config(enabled, teacher_p)
 
 
 def _with_point(cfg, rng, p_cam=(0.05, -0.02, 0.5), cameras=("head", "chest")):
@@ -132,14 +126,7 @@ def test_training_loss_teaches_the_pointer_and_conditions_on_the_label():
     rng = np.random.default_rng(4)
     items = [tf(_with_point(cfg, rng), train=True, rng=rng), tf(raw_sample(cfg, rng), train=True, rng=rng)]
     batch = tf.collate(items)
-    got = {}
-    orig = model.action_expert.forward
-
-    def spy(x, eta, kv, point=None, reach=None):
-        got["point"] = point.detach().clone()
-        return orig(x, eta, kv, point, reach)
-
-    model.action_expert.forward = spy
+    got = record_expert_conditioning(model)
     out = model.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     assert {"loss/act_point", "act_point/acc", "act_point/err"} <= set(out.metrics)
     assert out.loss > out.cfm, "the pointer's cross-entropy is part of the loss"

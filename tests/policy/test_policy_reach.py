@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy_helpers import randomize_zero_init, raw_sample
+from policy_helpers import act_point_config, randomize_zero_init, raw_sample, record_expert_conditioning
 from services.policy.model import build_model, get_config
 from services.policy.model.preprocess import act_point_uv, default_transform
 from services.policy.model.reach import (
@@ -21,14 +21,7 @@ from shared.layout import HAND_SLICES, to_relative
 
 
 def _cfg(teacher_p: float = 0.5):
-    cfg = get_config("egosteer-tiny")
-    cfg.flow.train_max_delay = 5
-    cfg.world_model.enabled = False
-    cfg.backbone.point_head_dim = 16
-    cfg.act_point.enabled = True
-    cfg.act_point.reach = True
-    cfg.act_point.teacher_p = teacher_p
-    return cfg.validate()
+    return act_point_config(teacher_p=teacher_p, reach=True)
 
 
 def _random_rotation(rng) -> np.ndarray:
@@ -95,14 +88,7 @@ def test_training_conditions_on_the_labelled_point_and_teaches_the_depth():
     s["act_point"] = np.array([0.05, -0.02, 0.5])
     batch = tf.collate([tf(s, train=True, rng=rng),
                         tf(raw_sample(cfg, rng, cameras=("chest",)), train=True, rng=rng)])
-    got = {}
-    orig = model.action_expert.forward
-
-    def spy(x, eta, kv, point=None, reach=None):
-        got["reach"] = reach.detach().clone()
-        return orig(x, eta, kv, point, reach)
-
-    model.action_expert.forward = spy
+    got = record_expert_conditioning(model)
     out = model.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     n = cfg.flow.num_noise_samples
     want = reach_features(torch.tensor([[0.05, -0.02, 0.5]]), batch["state_t"][:1], cfg.act_point.reach_scale_m)
