@@ -58,6 +58,7 @@ def crop_robot(rep: Any, start: int, end: int, suffix: str) -> Any:
         rep, episode=crop(rep.episode, start, end, suffix), chest_rgb=cut(rep.chest_rgb), chest_depth=cut(rep.chest_depth),
         chest_T_c_w=chest_T, joint_position=cut(rep.joint_position), joint_velocity=cut(rep.joint_velocity),
         joint_target=cut(rep.joint_target), command=cut(rep.command), intervention=cut(rep.intervention), mode=cut(rep.mode),
+        act_point=cut(rep.act_point),
         robot={**rep.robot, "dagger_segment": [int(start), int(end)]},
     )
 

@@ -47,3 +47,5 @@ def test_round_writes_only_intervention_frames(tmp_path):
     assert robot[0].intervention.all(), "only operator-driven frames"
     assert robot[0].chest_rgb is not None and len(robot[0].chest_rgb) == len(eps[0]), \
         "the policy sees the chest camera, so its refinement data must carry it"
+    assert robot[0].act_point is not None and len(robot[0].act_point) == len(eps[0]), \
+        "the act-point label is cut with the segment (the trainer's loader rejects a longer one)"
