@@ -13,17 +13,15 @@ default is frames 30 and 45, where they move 10-16 cm.
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 import torch
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--shards", required=True)
-    ap.add_argument("--tasks", default="pick_up_object,ball_in_bucket,press_button")
+    from demo_episodes import demo_parser
+
+    ap = demo_parser(__doc__)
     ap.add_argument("--episodes", type=int, default=10, help="per task")
     ap.add_argument("--shift", type=float, default=0.1, help="of the image width")
     ap.add_argument("--frames", default="30,45", help="frames of each demonstration to sample at")

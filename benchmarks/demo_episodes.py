@@ -3,6 +3,7 @@ episodes per task read through the trainer's own loader (so they see exactly wha
 
 from __future__ import annotations
 
+import argparse
 import glob
 from collections import defaultdict
 from collections.abc import Iterator
@@ -10,6 +11,15 @@ from typing import Any
 
 import numpy as np
 import torch
+
+
+def demo_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments every diagnosis script takes: ``--checkpoint``, ``--shards`` and ``--tasks``."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--shards", required=True)
+    ap.add_argument("--tasks", default="pick_up_object,ball_in_bucket,press_button")
+    return ap
 
 
 def load_policy(checkpoint: str) -> tuple[Any, Any, Any, Any]:

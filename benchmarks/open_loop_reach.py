@@ -11,17 +11,15 @@ failure with small open-loop errors is compounding drift; large ones say the chu
 
 from __future__ import annotations
 
-import argparse
 from collections import defaultdict
 
 import numpy as np
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--shards", required=True)
-    ap.add_argument("--tasks", default="pick_up_object,ball_in_bucket,press_button")
+    from demo_episodes import demo_parser
+
+    ap = demo_parser(__doc__)
     ap.add_argument("--frames", default="0,15,30,45")
     args = ap.parse_args()
 

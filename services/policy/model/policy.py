@@ -41,6 +41,7 @@ from services.policy.model.action_expert import ActionExpert
 from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
 from services.policy.model.config import EgoSteerConfig, get_config
 from services.policy.model.flow import cfm_loss, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta
+from services.policy.model.reach import backproject, reach_features
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
 
 BACKBONE_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "camera_present", "proprio")
@@ -135,9 +136,15 @@ class EgoSteerPolicy(nn.Module):
         """(B, rows*cols) pointer scores over the head camera's current-frame tokens, queried by the
         prompt's last token (which has seen the frames, the state and the instruction), and (B,) whether
         the sample has a head camera at all (without one its scores are zeros: no point to find)."""
+        logits, has_head, _ = self._head_scores(kv, batch)
+        return logits, has_head
+
+    def _head_scores(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(pointer logits, has_head, the head tokens they score) of :meth:`point_logits`."""
         query, keys, has_head = self._head_tokens(kv, batch)
-        logits = self.backbone.point_head(query, keys).float()
-        return logits.masked_fill(~has_head[:, None], 0.0), has_head
+        logits = self.backbone.point_head(query, keys).float().masked_fill(~has_head[:, None], 0.0)
+        return logits, has_head, keys
 
     def act_point(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(pointer logits, (B, 2) estimated point; the image centre for samples without a head camera)."""
@@ -146,8 +153,7 @@ class EgoSteerPolicy(nn.Module):
     def _pointer(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(logits, estimated point, (B, n) log depth of every cell or None without ``act_point.reach``)."""
-        query, keys, has_head = self._head_tokens(kv, batch)
-        logits = self.backbone.point_head(query, keys).float().masked_fill(~has_head[:, None], 0.0)
+        logits, has_head, keys = self._head_scores(kv, batch)
         est = self.point_estimate(logits.detach())
         est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
         log_depth = self.point_depth(keys).squeeze(-1).float() if self.point_depth is not None else None
@@ -160,8 +166,6 @@ class EgoSteerPolicy(nn.Module):
         missing = [k for k in ("head_k", "state_t") if k not in batch]
         if missing:
             raise KeyError(f"act_point.reach needs {missing} in the batch (the transform writes them)")
-        from services.policy.model.reach import backproject, reach_features
-
         depth = log_depth.detach().gather(1, self.point_cell(uv)[:, None]).squeeze(1).exp()
         head_k = batch["head_k"].to(self.device).float()
         known = head_k[:, 0] > 0  # no head camera: no point to reach for, the features are zero
@@ -363,7 +367,7 @@ class EgoSteerPolicy(nn.Module):
             _, est, log_depth = self._pointer(kv, batch)
             point = est if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
             if log_depth is not None:
-                reach = self.reach_of(point, log_depth, {k: v for k, v in batch.items() if k in ("head_k", "state_t")})
+                reach = self.reach_of(point, log_depth, batch)
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)

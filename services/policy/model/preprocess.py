@@ -57,7 +57,7 @@ from services.policy.model.config import (
 )
 from services.policy.model.reach import normalised_intrinsics
 from services.policy.model.tokenizer import special_token_ids
-from shared.geometry import project_pinhole
+from shared.geometry import project_pinhole, transform_points
 from shared.layout import ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -390,8 +390,7 @@ class EgoSteerTransform:
                 uv, ok = act_point_uv(sample["act_point"], T, np.asarray(intr["head"], np.float64),
                                       np.asarray(images["head"]).shape[1:3])
                 if ok:
-                    p = np.asarray(sample["act_point"], dtype=np.float64).reshape(3)
-                    xyz = (T[:3, :3] @ p + T[:3, 3]).astype(np.float32)
+                    xyz = transform_points(T, np.reshape(sample["act_point"], 3)).astype(np.float32)
             out["point_uv"], out["point_valid"], out["point_xyz"] = uv, np.bool_(ok), xyz
         return out
 
