@@ -120,7 +120,7 @@ def build_run_model(cfg: TrainConfig, model_cfg: Any, device: torch.device):
                      **src.model.state_dict()}
         missing, unexpected = model.load_state_dict(state, strict=False)
         fresh = ("backbone.point_head.", "action_expert.point_embed.", "point_depth.", "action_expert.reach_embed.",
-                 "action_expert.reach_gain.")
+                 "action_expert.reach_gain.", "action_expert.reach_fraction.")
         for prefix in fresh:  # a pointer head or act-point embedding added now starts from its initialisation
             if any(k.startswith(prefix) for k in missing):
                 log.info("init checkpoint %s has no %s: it starts fresh", cfg.init.checkpoint, prefix.rstrip("."))

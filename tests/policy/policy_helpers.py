@@ -56,10 +56,10 @@ def record_expert_conditioning(model) -> dict:
     got: dict = {}
     orig = model.action_expert.forward
 
-    def spy(x, eta, kv, point=None, reach=None):
+    def spy(x, eta, kv, point=None, reach=None, pos_scale=None):
         got["point"] = None if point is None else point.detach().clone()
         got["reach"] = None if reach is None else reach.detach().clone()
-        return orig(x, eta, kv, point, reach)
+        return orig(x, eta, kv, point, reach, pos_scale)
 
     model.action_expert.forward = spy
     return got

@@ -8,7 +8,8 @@ import torch
 
 from policy_helpers import act_point_config, randomize_zero_init, raw_sample, record_expert_conditioning
 from services.policy.model import build_model, get_config
-from services.policy.model.preprocess import act_point_uv, default_transform
+from services.policy.model.flow import euler_sample
+from services.policy.model.preprocess import NormStats, act_point_uv, default_transform
 from services.policy.model.reach import (
     backproject,
     normalised_intrinsics,
@@ -17,7 +18,7 @@ from services.policy.model.reach import (
     rot6d_to_matrix_torch,
 )
 from shared.geometry import matrix_to_rot6d, rot6d_to_matrix
-from shared.layout import HAND_SLICES, to_relative
+from shared.layout import HAND_SLICES, to_absolute, to_relative
 
 
 def _cfg(teacher_p: float = 0.5):
@@ -45,6 +46,32 @@ def test_reach_vector_is_the_relative_action_that_puts_the_wrist_on_the_point():
             np.testing.assert_allclose(r[i], want, atol=1e-5)
     d6 = rng.normal(size=(4, 6))
     np.testing.assert_allclose(rot6d_to_matrix_torch(torch.tensor(d6)).numpy(), rot6d_to_matrix(d6), atol=1e-6)
+
+
+def test_fingertip_reach_is_the_relative_action_that_puts_the_fingertips_centroid_on_the_point():
+    """``reach_site="fingertips"``: executing the reach as a relative translation (rotation and fingers
+    unchanged) brings the centroid of that hand's five fingertips, not its wrist, onto the point."""
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        state = rng.normal(size=48) * 0.2
+        for hs in HAND_SLICES.values():
+            state[hs.wrist_rot6d] = matrix_to_rot6d(_random_rotation(rng))
+            state[hs.fingertips] = rng.normal(0.0, 0.05, 15) + np.tile([0.0, 0.0, 0.12], 5)
+        p = rng.uniform(-0.5, 0.5, 3)
+        r = reach_vectors(torch.tensor(p)[None], torch.tensor(state)[None], "fingertips")[0].numpy()
+        for i, hs in enumerate(HAND_SLICES.values()):
+            rel = to_relative(state, state[None])[0]
+            rel[hs.wrist_pos] = r[i]
+            moved = to_absolute(state, rel[None])[0]
+            R = rot6d_to_matrix(moved[hs.wrist_rot6d])
+            centroid = moved[hs.wrist_pos] + R @ moved[hs.fingertips].reshape(5, 3).mean(0)
+            np.testing.assert_allclose(centroid, p, atol=1e-5)
+    with pytest.raises(ValueError, match="reach site"):
+        reach_vectors(torch.zeros(1, 3), torch.zeros(1, 48), "palm")
+    cfg = _cfg()
+    cfg.act_point.reach_site = "palm"
+    with pytest.raises(ValueError, match="reach_site"):
+        cfg.validate()
 
 
 def test_backprojection_inverts_the_pointer_label():
@@ -184,3 +211,48 @@ def test_reach_direction_moves_each_wrist_along_its_reach_and_nothing_else():
         c2 = get_config("egosteer-tiny")
         c2.act_point.reach_direction = True
         c2.validate()
+
+
+def test_reach_fraction_one_moves_the_named_wrist_exactly_onto_the_point():
+    """lam = 1 on the left hand (the fraction head's bias; the rest of the expert still zero): moving
+    the point moves every decoded left-wrist target by exactly that much, through non-trivial norm
+    stats and the transform's decoding, and nothing else moves. lam = 0 on the right hand."""
+    cfg = _cfg()
+    cfg.act_point.reach_fraction = True
+    cfg.validate()
+    rng = np.random.default_rng(7)
+    lo = -rng.uniform(0.05, 0.4, 48)
+    stats = NormStats(lo.copy(), -lo.copy(), lo, -lo * rng.uniform(0.5, 2.0, 48))
+    tf = default_transform(cfg, stats)
+    model = build_model(cfg, seed=0).eval()
+    with torch.no_grad():
+        model.action_expert.reach_fraction.bias.copy_(torch.tensor([1.0, 0.0]))
+    out = tf(raw_sample(cfg, rng, training=False))
+    assert out["action_pos_scale"].shape == (6,)
+    batch = tf.collate([out])
+    with torch.no_grad():
+        kv = model.encode(batch)
+    start = torch.zeros(1, 32, 48)  # velocity 0 off the wrist positions: start from relative identity rotations
+    for hs in HAND_SLICES.values():
+        start[..., hs.wrist_rot6d] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    chunks = {}
+    points = {"a": [0.05, -0.03, 0.55], "b": [-0.12, 0.04, 0.7]}
+    for name, xyz in points.items():
+        reach = reach_features(torch.tensor([xyz]), batch["state_t"], cfg.act_point.reach_scale_m)
+
+        def velocity(x, eta):
+            return model.action_expert(x, eta, kv, torch.tensor([[0.5, 0.5]]), reach, batch["action_pos_scale"])
+
+        with torch.no_grad():
+            x = euler_sample(velocity, start, None, 0, 5)
+        chunks[name] = tf.decode_actions(x[0].numpy(), batch["state_t"][0].numpy().astype(np.float64))
+    left, right = HAND_SLICES["left"].wrist_pos, HAND_SLICES["right"].wrist_pos
+    moved = chunks["a"][:, left] - chunks["b"][:, left]
+    np.testing.assert_allclose(moved, np.broadcast_to(np.subtract(points["a"], points["b"]), moved.shape), atol=1e-4)
+    others = np.ones(48, dtype=bool)
+    others[left] = False
+    np.testing.assert_allclose(chunks["a"][:, others], chunks["b"][:, others], atol=1e-5)
+    np.testing.assert_allclose(chunks["a"][:, right], chunks["b"][:, right], atol=1e-5)
+    batch.pop("action_pos_scale")
+    with pytest.raises(KeyError, match="action_pos_scale"):
+        model.sample_actions(batch)

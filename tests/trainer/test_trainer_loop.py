@@ -172,10 +172,12 @@ def test_a_run_adds_the_act_point_and_the_reach_to_a_policy_without_them(run, sh
 
     over = {"optim.steps": 2, "init.checkpoint": str(run[0].checkpoint),
             "model.overrides": {"backbone": {"point_head_dim": 16},
-                                "act_point": {"enabled": True, "reach": True, "reach_direction": True}}}
+                                "act_point": {"enabled": True, "reach": True, "reach_direction": True,
+                                              "reach_fraction": True}}}
     result = train(base_config(tmp_path / "reach", {"a": shard_sets["a"]}, **over))
     served = load_checkpoint(result.checkpoint)
-    assert served.config.act_point.reach_direction
+    assert served.config.act_point.reach_direction and served.config.act_point.reach_fraction
     assert served.model.point_depth is not None and served.model.action_expert.reach_gain is not None
+    assert served.model.action_expert.reach_fraction is not None
     assert module_group("point_depth.weight") == "action_expert"
     assert math.isfinite(read_metrics(result.run_dir)[-1]["loss"])

@@ -13,7 +13,9 @@ a checkpoint trained without it starts out unchanged. With ``act_point.reach`` t
 from each wrist (:mod:`services.policy.model.reach`), is embedded too and added both to the
 conditioning and to every action token, again from zero; with ``act_point.reach_direction`` the
 expert's last hidden state also gives per step and hand three gains along the unit reach vector,
-added to the velocity's wrist-position dimensions (zero-initialised as well).
+added to the velocity's wrist-position dimensions (zero-initialised as well); with
+``act_point.reach_fraction`` one fraction per step and hand of the whole reach vector (``lam * r``,
+in normalised action units), so lam = 1 is the action that puts the wrist on the point.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from torch import nn
 from services.policy.model.backbone import BackboneOutput
 from services.policy.model.config import EgoSteerConfig
 from services.policy.model.layers import ExpertRotary, JointAttention, SwiGLU, sinusoidal_embedding, text_positions
-from services.policy.model.reach import ReachEmbedding, reach_directions
+from services.policy.model.reach import ReachEmbedding, reach_directions, reach_metres
 from shared.layout import HAND_SLICES
 
 
@@ -97,6 +99,8 @@ class ActionExpert(nn.Module):
         self.point_embed = PointEmbedding(D, ap.fourier_bands) if ap.enabled else None
         self.reach_embed = ReachEmbedding(D) if ap.enabled and ap.reach else None
         self.reach_gain = nn.Linear(D, 6) if self.reach_embed is not None and ap.reach_direction else None
+        self.reach_fraction = nn.Linear(D, 2) if self.reach_embed is not None and ap.reach_fraction else None
+        self.reach_scale_m = ap.reach_scale_m
         self.init_weights()
 
     def init_weights(self) -> None:
@@ -125,15 +129,18 @@ class ActionExpert(nn.Module):
         if self.reach_embed is not None:
             nn.init.zeros_(self.reach_embed.mlp[-1].weight)
             nn.init.zeros_(self.reach_embed.mlp[-1].bias)
-        if self.reach_gain is not None:
-            nn.init.zeros_(self.reach_gain.weight)
-            nn.init.zeros_(self.reach_gain.bias)
+        for head in (self.reach_gain, self.reach_fraction):
+            if head is not None:
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
 
     def forward(self, noisy_actions: torch.Tensor, eta: torch.Tensor, kv: BackboneOutput,
-                point: torch.Tensor | None = None, reach: torch.Tensor | None = None) -> torch.Tensor:
+                point: torch.Tensor | None = None, reach: torch.Tensor | None = None,
+                pos_scale: torch.Tensor | None = None) -> torch.Tensor:
         """Velocity (B, h, 48) for noisy actions (B, h, 48) at per-token times eta (B, h) in [0, 1];
         ``point`` (B, 2): where the hand should act (required with ``act_point.enabled``); ``reach``
-        (B, 14): :func:`~services.policy.model.reach.reach_features` of it (with ``act_point.reach``)."""
+        (B, 14): :func:`~services.policy.model.reach.reach_features` of it (with ``act_point.reach``);
+        ``pos_scale`` (B, 6): the transform's ``action_pos_scale`` (with ``act_point.reach_fraction``)."""
         B, h, _ = noisy_actions.shape
         if kv.batch_size != B:
             raise ValueError(f"backbone batch {kv.batch_size} != action batch {B}")
@@ -155,11 +162,19 @@ class ActionExpert(nn.Module):
         shift, scale = self.final_modulation(c).chunk(2, dim=-1)
         y = modulate(self.final_norm(x), shift, scale)
         v = self.action_out(y)
-        if self.reach_gain is None:
+        if self.reach_gain is None and self.reach_fraction is None:
             return v
-        g = self.reach_gain(y).view(B, h, 2, 3)
-        u = reach_directions(reach).to(v.dtype)  # (B, 2, 3)
         along = torch.zeros_like(v)
-        for i, hand in enumerate(("left", "right")):
-            along[..., HAND_SLICES[hand].wrist_pos] = g[:, :, i] * u[:, None, i]
+        if self.reach_gain is not None:
+            g = self.reach_gain(y).view(B, h, 2, 3)
+            u = reach_directions(reach).to(v.dtype)  # (B, 2, 3)
+            for i, hand in enumerate(("left", "right")):
+                along[..., HAND_SLICES[hand].wrist_pos] += g[:, :, i] * u[:, None, i]
+        if self.reach_fraction is not None:
+            if pos_scale is None:
+                raise ValueError("act_point.reach_fraction needs pos_scale (B, 6): the transform's action_pos_scale")
+            lam = self.reach_fraction(y)  # (B, h, 2)
+            r = reach_metres(reach, self.reach_scale_m).to(v.dtype) * pos_scale.to(v).view(B, 2, 3)
+            for i, hand in enumerate(("left", "right")):
+                along[..., HAND_SLICES[hand].wrist_pos] += lam[:, :, i, None] * r[:, None, i]
         return v + along

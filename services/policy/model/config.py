@@ -267,6 +267,17 @@ class ActPointConfig:
     #: u the unit reach vector in that wrist's frame). Why: the embedding alone learns slowly; this
     #: way the direction comes from the geometry and the network only says how far, and which hand.
     reach_direction: bool = False
+    #: with ``reach``: per action step and hand, one fraction of the whole reach vector is added to the
+    #: velocity's wrist positions (``lam * r``, r in metres converted to normalised action units by the
+    #: transform's ``action_pos_scale``), so lam = 1 puts the wrist on the point whatever its distance.
+    #: Why: a gain on the unit direction has to learn the distance as well; after 1000 steps the chunk
+    #: followed a 12 cm shift of the point by 2-3 cm (session 16). A fraction of the vector is scale-free.
+    reach_fraction: bool = False
+    #: where the reach starts on each hand (:data:`~services.policy.model.reach.REACH_SITES`): the wrist,
+    #: or the centroid of the fingertips, so that ``reach_fraction`` lam = 1 puts the fingers, not the
+    #: wrist, on the point. Why: at a scripted grasp the wrist is 15-18 cm from the object's centre, an
+    #: offset the network would otherwise have to learn to scale with lam.
+    reach_site: str = "wrist"
 
 
 @dataclass
@@ -319,6 +330,10 @@ class EgoSteerConfig:
             raise ValueError("act_point.reach back-projects the act point: set act_point.enabled")
         if ap.reach_direction and not ap.reach:
             raise ValueError("act_point.reach_direction moves along the reach: set act_point.reach")
+        if ap.reach_fraction and not ap.reach:
+            raise ValueError("act_point.reach_fraction moves along the reach: set act_point.reach")
+        if ap.reach_site not in ("wrist", "fingertips"):
+            raise ValueError(f"act_point.reach_site must be 'wrist' or 'fingertips', got {ap.reach_site!r}")
         if ap.reach_scale_m <= 0 or ap.depth_loss_weight < 0:
             raise ValueError("act_point.reach_scale_m must be > 0 and depth_loss_weight >= 0")
         return self

@@ -26,6 +26,7 @@ Batch keys (B samples, L prompt tokens, n_cam cameras, k history frames, h = 32,
 ``point_xyz``          (B, 3) float           the act point label in the camera frame c_t (m)
 ``head_k``             (B, 4) float           head intrinsics normalised to the image (act_point.reach)
 ``state_t``            (B, 48)                current state in c_t, unnormalised (act_point.reach)
+``action_pos_scale``   (B, 6)                 normalised units per metre of the wrist positions (reach_fraction)
 =====================  =====================  ===============================================
 """
 
@@ -172,8 +173,17 @@ class EgoSteerPolicy(nn.Module):
         p = backproject(uv, depth, torch.where(known[:, None], head_k, torch.ones_like(head_k)))
         if xyz is not None:
             p = torch.where(torch.isfinite(xyz).all(1, keepdim=True), xyz.float(), p)
-        feats = reach_features(p, batch["state_t"].to(self.device), self.config.act_point.reach_scale_m)
+        ap = self.config.act_point
+        feats = reach_features(p, batch["state_t"].to(self.device), ap.reach_scale_m, ap.reach_site)
         return torch.where(known[:, None], feats, torch.zeros_like(feats))
+
+    def _pos_scale(self, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """(B, 6) ``action_pos_scale`` of the batch with ``act_point.reach_fraction``, else None."""
+        if not self.config.act_point.reach_fraction:
+            return None
+        if "action_pos_scale" not in batch:
+            raise KeyError("act_point.reach_fraction needs 'action_pos_scale' in the batch (the transform writes it)")
+        return batch["action_pos_scale"].to(self.device).float()
 
     def point_cell(self, uv: torch.Tensor) -> torch.Tensor:
         """(B,) index of the grid cell that holds each normalised point."""
@@ -235,7 +245,7 @@ class EgoSteerPolicy(nn.Module):
         eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
         x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
         rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
-        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach))
+        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), rep(self._pos_scale(batch)))
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
         l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n, self._cfm_dim_weights())
@@ -377,8 +387,10 @@ class EgoSteerPolicy(nn.Module):
             if prefix.ndim == 2:
                 prefix = prefix[None].expand(B, -1, -1)
 
+        pos_scale = self._pos_scale(batch)
+
         def velocity(x: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-            return self.action_expert(x.to(dtype), eta.to(dtype), kv, point, reach).float()
+            return self.action_expert(x.to(dtype), eta.to(dtype), kv, point, reach, pos_scale).float()
 
         out = euler_sample(velocity, noise, prefix, delay, steps)
         _sync(dev)

@@ -29,7 +29,9 @@ optional ``act_point`` (3,) the point the hand should act at, in the reference f
 ``point_uv`` (2,) normalised head-camera coordinates, ``point_valid`` and ``point_xyz`` (3,) the point
 in c_t (the policy's pointer label, :class:`~services.policy.model.config.ActPointConfig`); every
 training sample carries the three keys, and every sample ``head_k``, the head camera's normalised
-intrinsics (zeros without a head camera; :mod:`services.policy.model.reach`).
+intrinsics (zeros without a head camera; :mod:`services.policy.model.reach`); with
+``act_point.reach_fraction`` also ``action_pos_scale`` (6,), normalised action units per metre of
+the wrist positions.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ from services.policy.model.config import (
     VISION_START_TOKEN,
     EgoSteerConfig,
 )
-from services.policy.model.reach import normalised_intrinsics
+from services.policy.model.reach import action_pos_scale, normalised_intrinsics
 from services.policy.model.tokenizer import special_token_ids
 from shared.geometry import project_pinhole, transform_points
 from shared.layout import ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
@@ -380,6 +382,8 @@ class EgoSteerTransform:
             "state_t": state_t,
             "head_k": np.zeros(4, np.float32),
         }
+        if self.config.act_point.reach_fraction:
+            out["action_pos_scale"] = action_pos_scale(self.norm_stats.action_q01, self.norm_stats.action_q99)
         has_head = images.get("head") is not None and "head" in intr
         if has_head:
             out["head_k"] = normalised_intrinsics(intr["head"], np.asarray(images["head"]).shape[1:3])

@@ -23,6 +23,9 @@ from shared.layout import HAND_SLICES
 
 #: number of reach features: per hand the scaled vector (3), its scaled length (1) and its direction (3)
 REACH_FEATURES = 14
+#: where on the hand the reach starts: the wrist (the action's own origin) or the centroid of the five
+#: fingertips (where a grasp or a press happens; the wrist stops 15-18 cm short of a grasped object)
+REACH_SITES = ("wrist", "fingertips")
 
 
 def normalised_intrinsics(K: NDArray, raw_hw: tuple[int, int]) -> NDArray:
@@ -50,23 +53,30 @@ def rot6d_to_matrix_torch(d6: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
-def reach_vectors(point_cam: torch.Tensor, state_t: torch.Tensor) -> torch.Tensor:
-    """(B, 2, 3) the point in the left and right wrist frames: R_w^T (p - p_w), the translation a
-    relative action would need to bring that wrist onto the point. ``state_t`` (B, 48) in c_t."""
+def reach_vectors(point_cam: torch.Tensor, state_t: torch.Tensor, site: str = "wrist") -> torch.Tensor:
+    """(B, 2, 3) the translation, in each wrist's frame, that a relative action needs to bring that
+    hand's ``site`` onto the point, the hand's rotation and fingers unchanged: R_w^T (p - p_w) for the
+    wrist, minus the fingertips' centroid (already in the wrist frame) for ``fingertips``.
+    ``state_t`` (B, 48) in c_t."""
+    if site not in REACH_SITES:
+        raise ValueError(f"reach site {site!r} not in {REACH_SITES}")
     s = state_t.float()
     p = point_cam.float()
     out = []
     for hand in ("left", "right"):
         hs = HAND_SLICES[hand]
         R = rot6d_to_matrix_torch(s[:, hs.wrist_rot6d])
-        out.append(torch.einsum("bji,bj->bi", R, p - s[:, hs.wrist_pos]))
+        r = torch.einsum("bji,bj->bi", R, p - s[:, hs.wrist_pos])
+        if site == "fingertips":
+            r = r - s[:, hs.fingertips].view(-1, 5, 3).mean(1)
+        out.append(r)
     return torch.stack(out, dim=1)
 
 
-def reach_features(point_cam: torch.Tensor, state_t: torch.Tensor, scale_m: float) -> torch.Tensor:
+def reach_features(point_cam: torch.Tensor, state_t: torch.Tensor, scale_m: float, site: str = "wrist") -> torch.Tensor:
     """(B, 14) features of :func:`reach_vectors`: the vector and its length in units of ``scale_m``,
     and its direction (the part a constant-speed reach follows)."""
-    r = reach_vectors(point_cam, state_t)
+    r = reach_vectors(point_cam, state_t, site)
     n = r.norm(dim=-1, keepdim=True)
     feats = torch.cat([r / scale_m, n / scale_m, r / n.clamp_min(1e-3)], dim=-1)  # (B, 2, 7)
     return feats.flatten(1)
@@ -75,6 +85,19 @@ def reach_features(point_cam: torch.Tensor, state_t: torch.Tensor, scale_m: floa
 def reach_directions(feats: torch.Tensor) -> torch.Tensor:
     """(B, 2, 3) the unit reach vectors of :func:`reach_features` (zero where the features are)."""
     return feats.view(-1, 2, 7)[..., 4:7]
+
+
+def reach_metres(feats: torch.Tensor, scale_m: float) -> torch.Tensor:
+    """(B, 2, 3) the reach vectors of :func:`reach_features` in metres (zero where the features are)."""
+    return feats.view(-1, 2, 7)[..., 0:3] * scale_m
+
+
+def action_pos_scale(action_q01: NDArray, action_q99: NDArray) -> NDArray:
+    """(6,) float32 d(normalised action) / d(metres) of the left and right wrist positions under the
+    quantile normalisation of :class:`~services.policy.model.preprocess.NormStats`."""
+    lo, hi = np.asarray(action_q01, np.float64), np.asarray(action_q99, np.float64)
+    dims = np.r_[np.arange(48)[HAND_SLICES["left"].wrist_pos], np.arange(48)[HAND_SLICES["right"].wrist_pos]]
+    return (2.0 / np.maximum(hi[dims] - lo[dims], 1e-6)).astype(np.float32)
 
 
 class ReachEmbedding(nn.Module):
