@@ -234,6 +234,11 @@ class FlowConfig:
     deploy_keep_steps: int = 12  # of 32 predicted steps, keep 12: 4 prefix + 8 executed
 
 
+#: where on a hand the reach starts: the wrist (the action's own origin) or the centroid of the five
+#: fingertips (where a grasp or a press happens; the wrist stops 15-18 cm short of a grasped object)
+REACH_SITES = ("wrist", "fingertips")
+
+
 @dataclass
 class ActPointConfig:
     """The policy's own pointer: where the instructed hand should act, given to the action expert.
@@ -273,7 +278,7 @@ class ActPointConfig:
     #: Why: a gain on the unit direction has to learn the distance as well; after 1000 steps the chunk
     #: followed a 12 cm shift of the point by 2-3 cm (session 16). A fraction of the vector is scale-free.
     reach_fraction: bool = False
-    #: where the reach starts on each hand (:data:`~services.policy.model.reach.REACH_SITES`): the wrist,
+    #: where the reach starts on each hand (:data:`REACH_SITES`): the wrist,
     #: or the centroid of the fingertips, so that ``reach_fraction`` lam = 1 puts the fingers, not the
     #: wrist, on the point. Why: at a scripted grasp the wrist is 15-18 cm from the object's centre, an
     #: offset the network would otherwise have to learn to scale with lam.
@@ -332,8 +337,8 @@ class EgoSteerConfig:
             raise ValueError("act_point.reach_direction moves along the reach: set act_point.reach")
         if ap.reach_fraction and not ap.reach:
             raise ValueError("act_point.reach_fraction moves along the reach: set act_point.reach")
-        if ap.reach_site not in ("wrist", "fingertips"):
-            raise ValueError(f"act_point.reach_site must be 'wrist' or 'fingertips', got {ap.reach_site!r}")
+        if ap.reach_site not in REACH_SITES:
+            raise ValueError(f"act_point.reach_site must be one of {REACH_SITES}, got {ap.reach_site!r}")
         if ap.reach_scale_m <= 0 or ap.depth_loss_weight < 0:
             raise ValueError("act_point.reach_scale_m must be > 0 and depth_loss_weight >= 0")
         return self

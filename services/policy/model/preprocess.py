@@ -57,10 +57,10 @@ from services.policy.model.config import (
     VISION_START_TOKEN,
     EgoSteerConfig,
 )
-from services.policy.model.reach import action_pos_scale, normalised_intrinsics
+from services.policy.model.reach import normalised_intrinsics
 from services.policy.model.tokenizer import special_token_ids
 from shared.geometry import project_pinhole, transform_points
-from shared.layout import ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
+from shared.layout import LEFT, RIGHT, ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -107,6 +107,12 @@ class NormStats:
     def _unnorm(x: NDArray, lo: NDArray, hi: NDArray) -> NDArray:
         raw = (x + 1.0) / 2.0 * np.maximum(hi - lo, _NORM_EPS) + lo
         return np.where(ROTATION_MASK, x, raw)
+
+    def wrist_pos_scale(self) -> NDArray:
+        """(6,) float32 d(normalised action) / d(metre) of the left and right wrist positions (the
+        reach fraction's unit conversion, :class:`~services.policy.model.config.ActPointConfig`)."""
+        dims = np.r_[np.arange(STATE_DIM)[LEFT.wrist_pos], np.arange(STATE_DIM)[RIGHT.wrist_pos]]
+        return (2.0 / np.maximum(self.action_q99[dims] - self.action_q01[dims], _NORM_EPS)).astype(np.float32)
 
     def normalize_state(self, s: NDArray) -> NDArray:
         return self._norm(np.asarray(s, dtype=np.float64), self.state_q01, self.state_q99)
@@ -383,7 +389,7 @@ class EgoSteerTransform:
             "head_k": np.zeros(4, np.float32),
         }
         if self.config.act_point.reach_fraction:
-            out["action_pos_scale"] = action_pos_scale(self.norm_stats.action_q01, self.norm_stats.action_q99)
+            out["action_pos_scale"] = self.norm_stats.wrist_pos_scale()
         has_head = images.get("head") is not None and "head" in intr
         if has_head:
             out["head_k"] = normalised_intrinsics(intr["head"], np.asarray(images["head"]).shape[1:3])

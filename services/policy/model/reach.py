@@ -19,13 +19,11 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from services.policy.model.config import REACH_SITES
 from shared.layout import HAND_SLICES
 
 #: number of reach features: per hand the scaled vector (3), its scaled length (1) and its direction (3)
 REACH_FEATURES = 14
-#: where on the hand the reach starts: the wrist (the action's own origin) or the centroid of the five
-#: fingertips (where a grasp or a press happens; the wrist stops 15-18 cm short of a grasped object)
-REACH_SITES = ("wrist", "fingertips")
 
 
 def normalised_intrinsics(K: NDArray, raw_hw: tuple[int, int]) -> NDArray:
@@ -90,14 +88,6 @@ def reach_directions(feats: torch.Tensor) -> torch.Tensor:
 def reach_metres(feats: torch.Tensor, scale_m: float) -> torch.Tensor:
     """(B, 2, 3) the reach vectors of :func:`reach_features` in metres (zero where the features are)."""
     return feats.view(-1, 2, 7)[..., 0:3] * scale_m
-
-
-def action_pos_scale(action_q01: NDArray, action_q99: NDArray) -> NDArray:
-    """(6,) float32 d(normalised action) / d(metres) of the left and right wrist positions under the
-    quantile normalisation of :class:`~services.policy.model.preprocess.NormStats`."""
-    lo, hi = np.asarray(action_q01, np.float64), np.asarray(action_q99, np.float64)
-    dims = np.r_[np.arange(48)[HAND_SLICES["left"].wrist_pos], np.arange(48)[HAND_SLICES["right"].wrist_pos]]
-    return (2.0 / np.maximum(hi[dims] - lo[dims], 1e-6)).astype(np.float32)
 
 
 class ReachEmbedding(nn.Module):
