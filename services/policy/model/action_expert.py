@@ -164,17 +164,15 @@ class ActionExpert(nn.Module):
         v = self.action_out(y)
         if self.reach_gain is None and self.reach_fraction is None:
             return v
-        along = torch.zeros_like(v)
-        if self.reach_gain is not None:
-            g = self.reach_gain(y).view(B, h, 2, 3)
-            u = reach_directions(reach).to(v.dtype)  # (B, 2, 3)
-            for i, hand in enumerate(("left", "right")):
-                along[..., HAND_SLICES[hand].wrist_pos] += g[:, :, i] * u[:, None, i]
-        if self.reach_fraction is not None:
-            if pos_scale is None:
-                raise ValueError("act_point.reach_fraction needs pos_scale (B, 6): the transform's action_pos_scale")
-            lam = self.reach_fraction(y)  # (B, h, 2)
+        if self.reach_fraction is not None and pos_scale is None:
+            raise ValueError("act_point.reach_fraction needs pos_scale (B, 6): the transform's action_pos_scale")
+        along = torch.zeros(B, h, 2, 3, dtype=v.dtype, device=v.device)  # per hand, added to its wrist position
+        if self.reach_gain is not None:  # per-axis gains along the unit reach vector
+            along = along + self.reach_gain(y).view(B, h, 2, 3) * reach_directions(reach).to(v.dtype)[:, None]
+        if self.reach_fraction is not None:  # a fraction of the whole reach, in normalised action units
             r = reach_metres(reach, self.reach_scale_m).to(v.dtype) * pos_scale.to(v).view(B, 2, 3)
-            for i, hand in enumerate(("left", "right")):
-                along[..., HAND_SLICES[hand].wrist_pos] += lam[:, :, i, None] * r[:, None, i]
-        return v + along
+            along = along + self.reach_fraction(y)[..., None] * r[:, None]
+        v = v.clone()
+        for i, hand in enumerate(("left", "right")):
+            v[..., HAND_SLICES[hand].wrist_pos] += along[:, :, i]
+        return v
