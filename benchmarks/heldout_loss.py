@@ -1,5 +1,8 @@
 """Training loss on held-out demonstrations vs on training ones: does the policy generalise or memorise?
 
+With an ``act_point`` checkpoint it also reports the pointer's accuracy (the labelled head-camera cell)
+on both: a pointer that is right on the training scenes and wrong on new ones has learned the scenes.
+
 Same checkpoint, same sampling (every ``--stride``-th frame, fixed noise and flow times, eval mode),
 per task: the flow-matching loss on episodes the model was trained on against episodes from seeds it
 never saw. A held-out loss far above the training loss says the model recognises training scenes
@@ -18,17 +21,22 @@ import numpy as np
 import torch
 
 
-def losses(model, tf, asm, pattern: str, per_task: int, stride: int, cameras) -> dict[str, list[float]]:
+def losses(model, tf, asm, pattern: str, per_task: int, stride: int, cameras) -> tuple[dict, dict]:
+    """Per task: the CFM loss of every 16-sample batch, and its pointer accuracy (act_point only)."""
     from demo_episodes import demo_episodes
 
     out: dict[str, list[float]] = defaultdict(list)
+    acc: dict[str, list[float]] = defaultdict(list)
     for task, le in demo_episodes(pattern, None, cameras, per_task):
         items = [tf(asm.assemble(le, t, 0, 4), train=False) for t in range(0, len(le), stride)]
         for i in range(0, len(items), 16):
             with torch.no_grad():
                 g = torch.Generator().manual_seed(i)
-                out[task].append(float(model.compute_loss(tf.collate(items[i:i + 16]), generator=g).cfm))
-    return out
+                res = model.compute_loss(tf.collate(items[i:i + 16]), generator=g)
+                out[task].append(float(res.cfm))
+                if "act_point/acc" in res.metrics:
+                    acc[task].append(float(res.metrics["act_point/acc"]))
+    return out, acc
 
 
 def main() -> None:
@@ -44,12 +52,17 @@ def main() -> None:
 
     model, tf, cfg, asm = load_policy(args.checkpoint)
     cams = tuple(cfg.inputs.cameras)
-    tr = losses(model, tf, asm, args.train, args.per_task, args.stride, cams)
-    ho = losses(model, tf, asm, args.heldout, args.per_task, args.stride, cams)
-    print(f"{'task':16s} {'train CFM':>10s} {'held-out CFM':>13s} {'ratio':>6s}")
+    tr, tr_acc = losses(model, tf, asm, args.train, args.per_task, args.stride, cams)
+    ho, ho_acc = losses(model, tf, asm, args.heldout, args.per_task, args.stride, cams)
+    point = bool(tr_acc and ho_acc)
+    print(f"{'task':16s} {'train CFM':>10s} {'held-out CFM':>13s} {'ratio':>6s}"
+          + (f" {'train pointer':>14s} {'held-out pointer':>17s}" if point else ""))
     for t in sorted(set(tr) & set(ho)):
         a, b = np.mean(tr[t]), np.mean(ho[t])
-        print(f"{t:16s} {a:10.4f} {b:13.4f} {b / a:6.1f}")
+        row = f"{t:16s} {a:10.4f} {b:13.4f} {b / a:6.1f}"
+        if point:
+            row += f" {100 * np.mean(tr_acc[t]):13.0f}% {100 * np.mean(ho_acc[t]):16.0f}%"
+        print(row)
 
 
 if __name__ == "__main__":

@@ -38,6 +38,10 @@ def collect(
     height: int = 240,
     lerobot: Annotated[Optional[Path], typer.Option(help="also export the recorded episodes to LeRobot v3.0 here")] = None,
     connect: Annotated[Optional[str], typer.Option("--connect", help="router endpoint for --bus")] = None,
+    perturb: Annotated[float, typer.Option(help="DART noise: std (m) of a smooth random offset on the executed wrists; "
+                                                "the clean command is recorded (services/teleop/perturb.py; in process only)")] = 0.0,
+    max_time: Annotated[Optional[float], typer.Option(help="cut every attempt at this many simulated seconds (with "
+                                                          "--keep-failures: the opening seconds of many scenes; in process only)")] = None,
 ) -> None:
     """Scripted demonstrations through the whole path (operator -> arbiter -> controller -> simulator -> recorder)."""
     from rich.console import Console
@@ -45,6 +49,16 @@ def collect(
     from rich.table import Table
 
     names = _tasks(task)
+    if perturb and bus:
+        raise typer.BadParameter("--perturb runs in process only (the bus services execute what the arbiter sends)")
+    if max_time is not None and (bus or not max_time > 0):
+        raise typer.BadParameter("--max-time must be > 0 s and runs in process only")
+    from services.teleop.perturb import PerturbConfig
+
+    try:
+        noise = PerturbConfig(sigma_m=perturb) if perturb else None
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
     console = Console()
     total = len(names) * episodes
     ok = 0
@@ -66,7 +80,8 @@ def collect(
             from services.teleop.collect import collect as run
 
             summary = run(names, episodes, seed0=seed, out_dir=out, record=out is not None,
-                          image_size=(width, height), keep_failures=keep_failures, on_episode=on_episode)
+                          image_size=(width, height), keep_failures=keep_failures, on_episode=on_episode, perturb=noise,
+                          max_time=max_time)
     table = Table(title=f"scripted demonstrations ({'bus, real time' if bus else 'in process'})")
     for col in ("task", "episodes", "success", "rate", "sim s / ep", "wall s / ep", "failures"):
         table.add_column(col)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.teleop.perturb import PerturbConfig
 from services.teleop.stack import EpisodeResult, RobotStack
 
 
@@ -49,11 +50,17 @@ def collect(
     prefix: str = "demos",
     on_episode: Callable[[EpisodeResult], None] | None = None,
     stack: RobotStack | None = None,
+    perturb: PerturbConfig | None = None,
+    max_time: float | None = None,
 ) -> CollectSummary:
     """``episodes`` scripted attempts per task, seeds ``seed0 .. seed0+episodes-1``.
 
     With ``record`` (and ``out_dir``) every kept attempt is written to WebDataset shards; failures
     are dropped unless ``keep_failures`` (they carry ``success=False`` in their metadata).
+    ``perturb`` disturbs the executed wrists and records the clean command (DART,
+    :mod:`services.teleop.perturb`); the episodes' metadata carry its sigma. ``max_time`` cuts every
+    attempt at that many simulated seconds (with ``keep_failures``: the opening seconds of many scenes;
+    the trainer masks the chunk steps past an episode's end, so their labels stay true).
     """
     import time
 
@@ -71,7 +78,9 @@ def collect(
     try:
         for task, seed in order:
             rec = EpisodeRecorder(keep_failures=keep_failures) if writer is not None else None
-            res = st.run_episode(task, seed, recorder=rec)
+            if rec is not None and perturb is not None:
+                rec.extra_meta = {"perturbation_sigma_m": perturb.sigma_m}
+            res = st.run_episode(task, seed, recorder=rec, perturb=perturb, max_time=max_time)
             if writer is not None and res.episode is not None:
                 writer.write(res.episode)
             res.episode = None  # do not keep the frames in memory

@@ -28,6 +28,7 @@ import numpy as np
 from services.controller.calibration import HandEyeCalibration
 from services.controller.core import Controller, ControllerConfig
 from services.teleop.arbiter import Arbiter, ArbiterConfig, Mode, PolicyDriver, RobotView
+from services.teleop.perturb import PerturbConfig, WristPerturbation
 from services.teleop.scripted.operator import InterventionPlan, OperatorSignals, ScriptedOperator
 from shared.geometry import transform_to_pose
 from shared.layout import change_frame, state_vector
@@ -88,11 +89,17 @@ class RobotStack:
         self.arbiter.clock_ns = lambda: int(round(self.sim.time * 1e9))  # in-process frames carry simulated time
         self.T_c_w = np.eye(4)
         self.seq = 0
+        #: the wrist offsets (camera frame, m) a perturbation added to the last targets; the robot view
+        #: reports the commanded wrists without them, so the recorder stores the operator's command
+        self._offsets: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ robot view
     def robot_view(self) -> RobotView:
         c = self.controller
         wrists = {s: c.commanded_wrist(s) for s in SIDES}
+        for s, off in self._offsets.items():
+            wrists[s] = wrists[s].copy()
+            wrists[s][:3, 3] -= off
         hand_q = {s: c.hand_joints(s) for s in SIDES}
 
         def command_state() -> np.ndarray:
@@ -144,11 +151,18 @@ class RobotStack:
         instruction_level: int | None = None,
         on_tick: Callable[["RobotStack", Any], None] | None = None,
         stop_on_success: bool = True,
+        perturb: PerturbConfig | None = None,
     ) -> EpisodeResult:
         """One task attempt. ``driver='teleop'``: the operator drives from the start; ``'policy'``:
-        the arbiter's policy drives and the operator watches (intervening per ``plan``)."""
+        the arbiter's policy drives and the operator watches (intervening per ``plan``).
+
+        ``perturb`` (DART, :mod:`services.teleop.perturb`): while the operator drives, the wrist
+        targets sent to the controller carry a smooth random offset and the recorded command does not.
+        """
         wall0 = time.perf_counter()
         self.reset(task, seed, instruction_level)
+        self._offsets = {}
+        noise = WristPerturbation(perturb, seed, task) if perturb is not None and perturb.sigma_m > 0 else None
         sim, ctrl, arb = self.sim, self.controller, self.arbiter
         if operator is None:
             operator = ScriptedOperator(sim, seed, dt=CONTROL_DT, plan=plan)
@@ -183,7 +197,15 @@ class RobotStack:
                 if policy is not None and hasattr(policy, "observe"):
                     policy.observe(frames_rgb, t)
             out = arb.tick(t, view)
+            disturb = noise is not None and arb.mode == Mode.TELEOP
             for s, T in out.wrist.items():
+                if disturb:
+                    off = noise.offset(s, t)
+                    T = T.copy()
+                    T[:3, 3] += off
+                    self._offsets[s] = off
+                elif s in self._offsets:
+                    del self._offsets[s]
                 ctrl.set_wrist_target(s, T, t)
             for s, h in out.hand.items():
                 if h.joints is not None:
@@ -215,9 +237,11 @@ class RobotStack:
         ts = sim.task_state()
         result = EpisodeResult(task, seed, success, reason, float(sim.time), time.perf_counter() - wall0, ticks, frames,
                                list(arb.intervention_steps), sim.instruction,
-                               status={"arbiter": arb.status(), "controller": ctrl.status(), "progress": ts.progress})
+                               status={"arbiter": arb.status(), "controller": ctrl.status(), "progress": ts.progress,
+                                       **({"perturbation_max_m": noise.max_norm} if noise is not None else {})})
         if recorder is not None:
             result.episode = recorder.end(self, result)
         arb.stop()
+        self._offsets = {}
         return result
 

@@ -31,3 +31,25 @@ def test_collect_interleaves_tasks_so_every_shard_mixes_them(tmp_path):
     assert len(kept) == 4, s.results  # both tasks are >= 98 % scripted: these seeds succeed
     for shard in s.shards:
         assert {e.key.split("_s")[0] for e in read_shard(shard)} == {"press_button", "lift_box"}
+
+
+def test_collect_perturbed_openings_of_many_scenes(tmp_path):
+    """``--perturb`` with ``--max-time --keep-failures``: the first seconds of each scene, disturbed, kept."""
+    from services.teleop.recorder import read_robot_shard
+
+    out = tmp_path / "o"
+    r = CliRunner().invoke(app, ["collect", "--task", "pick_up_object", "--episodes", "2", "--out", str(out),
+                                 "--width", "48", "--height", "36", "--perturb", "0.015", "--max-time", "1.0",
+                                 "--keep-failures"])
+    assert r.exit_code == 0, r.output
+    eps = [e for s in sorted(out.glob("*.tar")) for e in read_robot_shard(str(s))]
+    assert len(eps) == 2
+    for e in eps:
+        assert len(e.episode) == 30, "1 s at 30 Hz"
+        assert e.robot["reason"] == "timeout" and e.robot["perturbation_sigma_m"] == 0.015
+
+
+def test_collect_refuses_bad_perturbation_and_cut():
+    for args in (["--perturb", "-0.1"], ["--max-time", "0"], ["--perturb", "0.01", "--bus"]):
+        r = CliRunner().invoke(app, ["collect", "--task", "press_button", "--episodes", "1", *args])
+        assert r.exit_code != 0, args
