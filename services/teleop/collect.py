@@ -78,8 +78,6 @@ def collect(
     try:
         for task, seed in order:
             rec = EpisodeRecorder(keep_failures=keep_failures) if writer is not None else None
-            if rec is not None and perturb is not None:
-                rec.extra_meta = {"perturbation_sigma_m": perturb.sigma_m}
             res = st.run_episode(task, seed, recorder=rec, perturb=perturb, max_time=max_time)
             if writer is not None and res.episode is not None:
                 writer.write(res.episode)

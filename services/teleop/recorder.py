@@ -157,7 +157,6 @@ class EpisodeRecorder:
         self.depth = depth
         self.keep_failures = keep_failures
         self.attempt_label = attempt_label
-        self.extra_meta: dict[str, Any] = {}  #: added to every attempt's metadata (e.g. the perturbation)
         self._rows: dict[str, list[Any]] = {}
         self._meta: dict[str, Any] = {}
         self.last: RobotEpisode | None = None
@@ -170,7 +169,7 @@ class EpisodeRecorder:
         self.begin_meta({"task": task, "seed": int(seed), "driver": driver, "instruction": sim.instruction,
                          "instructions": list(info.get("instructions", [])), "category": info.get("category", ""),
                          "K": K, "image_size": list(sim.image_size) if sim.image_size else None,
-                         "hand": info.get("hand", ""), **self.extra_meta})
+                         "hand": info.get("hand", "")})
 
     def begin_meta(self, meta: dict[str, Any]) -> None:
         """Start an attempt from its metadata (task, seed, driver, instruction(s), K per camera, image_size)."""
@@ -242,7 +241,7 @@ class EpisodeRecorder:
                       "intervention_frames": int(np.sum(r["intervention"])), "sim_time": result.sim_time,
                       "fps": FPS, "joint_names": list(robot.JOINT_NAMES),
                       "cameras": list(self.cameras), "status": result.status,
-                      **{k: m[k] for k in self.extra_meta if k in m}}
+                      **{k: v for k, v in result.status.items() if k.startswith("perturbation_")}}
         instructions = [m["instruction"]] + [s for s in m["instructions"] if s != m["instruction"]]
         ep = ef.Episode(
             key=key, K=np.asarray(m["K"]["head"], np.float64), T_c_w=np.stack(r["head_T"]), state=state, action=action,

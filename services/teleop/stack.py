@@ -238,7 +238,8 @@ class RobotStack:
         result = EpisodeResult(task, seed, success, reason, float(sim.time), time.perf_counter() - wall0, ticks, frames,
                                list(arb.intervention_steps), sim.instruction,
                                status={"arbiter": arb.status(), "controller": ctrl.status(), "progress": ts.progress,
-                                       **({"perturbation_max_m": noise.max_norm} if noise is not None else {})})
+                                       **({"perturbation_sigma_m": perturb.sigma_m, "perturbation_max_m": noise.max_norm}
+                                          if noise is not None else {})})
         if recorder is not None:
             result.episode = recorder.end(self, result)
         arb.stop()

@@ -43,7 +43,6 @@ def test_disturbed_demonstration_records_the_clean_command():
     eps = {}
     for sigma in (0.0, 0.02):
         rec = EpisodeRecorder()
-        rec.extra_meta = {"perturbation_sigma_m": sigma}
         r = st.run_episode("pick_up_object", 5, recorder=rec, perturb=PerturbConfig(sigma_m=sigma))
         assert r.success, f"sigma {sigma}: {r.reason}"
         eps[sigma] = r
