@@ -29,6 +29,8 @@ CkptOpt = Annotated[Optional[Path], typer.Option("--checkpoint", help="policy ch
 ShardsOpt = Annotated[list[str], typer.Option("--shards", help="[NAME=]PATH|GLOB|@list.txt, repeatable")]
 WeightOpt = Annotated[list[str], typer.Option("--weight", help="NAME=W quality weight (1..10), repeatable")]
 SegOpt = Annotated[list[str], typer.Option("--segments", help="NAME=all|intervention, repeatable")]
+PointerOnlyOpt = Annotated[list[str], typer.Option(
+    "--pointer-only", help="NAME: train the pointer on this dataset, its actions masked out of L_CFM; repeatable")]
 RunDirOpt = Annotated[Optional[Path], typer.Option("--run-dir", help="where checkpoints and metrics go")]
 StepsOpt = Annotated[Optional[int], typer.Option("--steps", help="optimizer steps")]
 BatchOpt = Annotated[Optional[int], typer.Option("--batch-size", help="global batch size")]
@@ -48,7 +50,8 @@ def _kv(items: list[str], what: str) -> dict[str, str]:
 
 def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], segments: list[str],
                run_dir: Path | None, steps: int | None, batch_size: int | None, sets: list[str],
-               resume: bool | None, base_datasets: list[dict[str, Any]] | None) -> dict[str, Any]:
+               resume: bool | None, base_datasets: list[dict[str, Any]] | None,
+               pointer_only: list[str] | None = None) -> dict[str, Any]:
     import yaml
 
     ov: dict[str, Any] = {}
@@ -68,20 +71,31 @@ def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], s
     if resume is not None:
         ov["checkpoint.resume"] = resume
     w, sg = _kv(weights, "--weight"), _kv(segments, "--segments")
+    po = set(pointer_only or [])
+    if po:
+        if shards:
+            named = {s.partition("=")[0] if ("=" in s and not s.startswith(("/", ".", "@"))) else "data" for s in shards}
+        else:
+            named = {d.get("name") for d in (base_datasets or [])}
+        unknown = sorted(po - named)
+        if unknown:
+            raise typer.BadParameter(f"--pointer-only names no dataset: {unknown} (datasets: {sorted(named)})")
     if shards:
         groups: dict[str, list[str]] = {}
         for s in shards:
             name, _, pat = s.partition("=") if ("=" in s and not s.startswith(("/", ".", "@"))) else ("data", "", s)
             groups.setdefault(name or "data", []).append(pat)
-        ov["data.datasets"] = [{"name": n, "shards": p, "weight": float(w.get(n, 1.0)), "segments": sg.get(n, "all")}
-                               for n, p in groups.items()]
-    elif (w or sg) and base_datasets:
+        ov["data.datasets"] = [{"name": n, "shards": p, "weight": float(w.get(n, 1.0)), "segments": sg.get(n, "all"),
+                                "action_loss": n not in po} for n, p in groups.items()]
+    elif (w or sg or po) and base_datasets:
         ds = [dict(d) for d in base_datasets]
         for d in ds:
             if d["name"] in w:
                 d["weight"] = float(w[d["name"]])
             if d["name"] in sg:
                 d["segments"] = sg[d["name"]]
+            if d["name"] in po:
+                d["action_loss"] = False
         ov["data.datasets"] = ds
     return ov
 
@@ -111,10 +125,10 @@ def _base_datasets(config: Path | None) -> list[dict[str, Any]] | None:
 
 def _recipe_command(recipe: str):
     def command(config: ConfigOpt = None, checkpoint: CkptOpt = None, shards: ShardsOpt = [], weight: WeightOpt = [],
-                segments: SegOpt = [], run_dir: RunDirOpt = None, steps: StepsOpt = None, batch_size: BatchOpt = None,
-                set_: SetOpt = [], resume: ResumeOpt = None) -> None:
+                segments: SegOpt = [], pointer_only: PointerOnlyOpt = [], run_dir: RunDirOpt = None,
+                steps: StepsOpt = None, batch_size: BatchOpt = None, set_: SetOpt = [], resume: ResumeOpt = None) -> None:
         ov = _overrides(checkpoint, shards, weight, segments, run_dir, steps, batch_size, set_, resume,
-                        _base_datasets(config))
+                        _base_datasets(config), pointer_only)
         _run(recipe, config, ov)
 
     command.__doc__ = {
@@ -139,7 +153,7 @@ def run_cmd(config: Annotated[Path, typer.Argument(help="YAML config (its 'recip
 
 @app.command()
 def inspect(config: ConfigOpt = None, shards: ShardsOpt = [], weight: WeightOpt = [], segments: SegOpt = [],
-            set_: SetOpt = []) -> None:
+            pointer_only: PointerOnlyOpt = [], set_: SetOpt = []) -> None:
     """Index the shards and print datasets, frames, mixture probabilities and skipped items (no training)."""
     import logging
     import tempfile
@@ -149,7 +163,7 @@ def inspect(config: ConfigOpt = None, shards: ShardsOpt = [], weight: WeightOpt 
     from services.trainer.episodes import WarnOnce
 
     logging.basicConfig(level=logging.WARNING)
-    ov = _overrides(None, shards, weight, segments, None, None, None, set_, None, _base_datasets(config))
+    ov = _overrides(None, shards, weight, segments, None, None, None, set_, None, _base_datasets(config), pointer_only)
     try:
         cfg = load_config(config, overrides=ov)
         paths = validate_paths(cfg)

@@ -50,6 +50,11 @@ class DatasetConfig:
     weight: float = 1.0  # the paper's quality score w_i in [1, 10]
     segments: Literal["all", "intervention"] = "all"  # "intervention": only DAgger correction frames
     tasks: list[str] = field(default_factory=list)  # only episodes of these tasks (meta source.task); [] = all
+    #: False: every chunk step of this dataset is masked out of L_CFM, so it trains the pointer (and
+    #: the VLM heads) only. Why: the first seconds of many new scenes teach the pointer where the named
+    #: object is (53 -> 69 % of cells on new scenes), but as action data those barely-moving openings
+    #: were 29 % of the samples and cost the tasks that worked (session 18: 31 -> 16/120)
+    action_loss: bool = True
 
 
 @dataclass
@@ -214,6 +219,10 @@ class TrainConfig:
                 raise ConfigError(f"dataset {d.name!r}: segments must be 'all' or 'intervention'")
             if not isinstance(d.tasks, list) or not all(isinstance(t, str) and t for t in d.tasks):
                 raise ConfigError(f"dataset {d.name!r}: tasks must be a list of task names")
+            if not isinstance(d.action_loss, bool):
+                raise ConfigError(f"dataset {d.name!r}: action_loss must be true or false")
+        if not any(d.action_loss for d in dt.datasets):
+            raise ConfigError("every dataset has action_loss: false: nothing would train the actions")
         if dt.balance not in ("dataset", "task"):
             raise ConfigError(f"data.balance must be 'dataset' or 'task', not {dt.balance!r}")
         if self.recipe not in ("pretrain", "posttrain", "dagger"):

@@ -50,6 +50,13 @@ class DatasetSpec:
     weight: float
     segments: str
     shards: list[ShardIndex]  # usable shards only (corrupt and empty ones are dropped)
+    action_loss: bool = True  # False: chunks masked out of L_CFM (DatasetConfig.action_loss)
+
+    def finish(self, sample: dict[str, Any]) -> dict[str, Any]:
+        """An assembled sample as this dataset trains it: without action loss every chunk step is masked."""
+        if not self.action_loss:
+            sample["action_mask"] = np.zeros_like(np.asarray(sample["action_mask"], dtype=bool))
+        return sample
 
     @property
     def frames(self) -> int:
@@ -144,7 +151,7 @@ class DatasetStream:
         for t, ins, dl in zip(kept.tolist(), instr.tolist(), delay.tolist()):
             ref: Ref = (self.d, sid, e, int(t), int(ins), int(dl))
             try:
-                self.window.append((ref, self.asm.assemble(le, *ref[3:])))
+                self.window.append((ref, self.spec.finish(self.asm.assemble(le, *ref[3:]))))
             except SampleError as err:
                 self.warn(err.cause, str(err))
 
@@ -180,7 +187,7 @@ class EpisodeCache:
             spec = self.specs[d]
             sh = spec.shards[sid]
             self._eps[(d, sid, e)] = load_episode(sh.path, sh.episodes[e], self.asm.cameras, spec.segments)
-        return self.asm.assemble(self._eps[(d, sid, e)], *ref[3:])
+        return self.specs[d].finish(self.asm.assemble(self._eps[(d, sid, e)], *ref[3:]))
 
     def samples(self, refs: list[list[int]]) -> list[tuple[Ref, dict[str, Any]]]:
         """Rebuild saved references; one whose episode no longer reads is dropped (and counted)."""
@@ -519,7 +526,7 @@ def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache
                 warn("empty_shard", f"{p}: no usable frames")
                 continue
             usable.append(idx)
-        spec = DatasetSpec(dc.name, float(dc.weight), dc.segments, usable)
+        spec = DatasetSpec(dc.name, float(dc.weight), dc.segments, usable, bool(getattr(dc, "action_loss", True)))
         if spec.frames == 0 or not usable:
             what = f" of tasks {sorted(keep)}" if keep else ""
             warn("empty_dataset", f"dataset {dc.name!r} has zero usable frames{what} ({len(shard_paths[dc.name])} shards)")
@@ -559,13 +566,14 @@ def balance_by_task(specs: list[DatasetSpec]) -> list[DatasetSpec]:
                 if sub.anchors:
                     by_task.setdefault(t, []).append(sub)
         for t, shards in by_task.items():
-            parts.setdefault(t, []).append(DatasetSpec(f"{s.name}/{t or 'untasked'}", s.weight, s.segments, shards))
+            parts.setdefault(t, []).append(DatasetSpec(f"{s.name}/{t or 'untasked'}", s.weight, s.segments, shards,
+                                                     s.action_loss))
     out: list[DatasetSpec] = []
     for t in sorted(parts):
         inside = np.array([p.sampling_weight for p in parts[t]], dtype=np.float64)
         for p, q in zip(parts[t], inside / inside.sum()):
             share = float(q) / len(parts)
-            out.append(DatasetSpec(p.name, share / math.sqrt(p.frames), p.segments, p.shards))
+            out.append(DatasetSpec(p.name, share / math.sqrt(p.frames), p.segments, p.shards, p.action_loss))
     return out
 
 
@@ -573,4 +581,5 @@ def mixture_table(specs: list[DatasetSpec]) -> list[dict[str, Any]]:
     p = mixture_probabilities(specs)
     return [{"dataset": s.name, "shards": len(s.shards), "episodes": sum(len(x.episodes) for x in s.shards),
              "frames": s.frames, "weight": s.weight, "sampling_weight": round(s.sampling_weight, 3),
+             "action_loss": s.action_loss,
              "probability": round(float(q), 4)} for s, q in zip(specs, p)]

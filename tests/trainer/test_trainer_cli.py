@@ -32,6 +32,16 @@ def test_inspect_reports_mixture_and_skips(shard_sets, tmp_path):
     assert out["skipped"]["corrupt_shard"] == 1
 
 
+def test_inspect_shows_a_pointer_only_dataset_and_refuses_an_unknown_name(shard_sets):
+    args = ["inspect", "--shards", f"a={shard_sets['a'][0]}", "--shards", f"open={shard_sets['b'][0]}"]
+    r = runner.invoke(app, [*args, "--pointer-only", "open"])
+    assert r.exit_code == 0, r.output
+    rows = {d["dataset"]: d for d in json.loads(r.stdout)["datasets"]}
+    assert rows["open"]["action_loss"] is False and rows["a"]["action_loss"] is True
+    r = runner.invoke(app, [*args, "--pointer-only", "opne"])
+    assert r.exit_code != 0 and "names no dataset" in r.output
+
+
 def test_flops_command_predicts_throughput():
     r = runner.invoke(app, ["flops", "--config", "egosteer-2b", "--gpus", "8"])
     assert r.exit_code == 0, r.output

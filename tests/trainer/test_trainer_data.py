@@ -331,3 +331,36 @@ def test_balance_is_validated():
     with pytest.raises(ConfigError, match="data.balance"):
         load_config(None, recipe="posttrain", overrides={"data.datasets": [{"name": "r", "shards": ["x.tar"]}],
                                                           "data.balance": "episode"})
+
+
+def test_pointer_only_dataset_masks_every_chunk_step(shard_sets, tiny_cfg, tmp_path):
+    """A dataset with ``action_loss: false`` reaches the batch with every action step masked (so
+    L_CFM ignores it), while the other dataset keeps its chunk mask; the mixture table says which."""
+    from services.trainer.config import DatasetConfig
+    from services.trainer.data import mixture_table
+
+    ds = [DatasetConfig("a", shard_sets["a"], 1.0), DatasetConfig("open", shard_sets["b"], 1.0, action_loss=False)]
+    specs = build_datasets(ds, {"a": shard_sets["a"], "open": shard_sets["b"]}, str(tmp_path / "index"))
+    assert [s.action_loss for s in specs] == [True, False]
+    assert [r["action_loss"] for r in mixture_table(specs)] == [True, False]
+    s = Stream(_spec(specs, tiny_cfg, keep_prob=1.0, streams=1, micro_batch=4), 0)
+    seen = {0: 0, 1: 0}
+    for _ in range(8):
+        out = s.produce()
+        mask = out["batch"]["action_mask"]
+        for row, ref in enumerate(out["refs"]):
+            seen[ref[0]] += 1
+            if ref[0] == 1:
+                assert not mask[row].any()
+            else:
+                assert mask[row].any()
+    assert seen[0] > 0 and seen[1] > 0
+
+
+def test_config_refuses_a_mixture_without_action_loss(shard_sets, tmp_path):
+    from services.trainer.config import ConfigError, load_config
+
+    ov = {"run_dir": str(tmp_path / "r"),
+          "data.datasets": [{"name": "a", "shards": shard_sets["a"], "action_loss": False}]}
+    with pytest.raises(ConfigError, match="nothing would train the actions"):
+        load_config(None, recipe="posttrain", overrides=ov)
