@@ -204,7 +204,8 @@ class Trainer:
             specs = build_datasets(cfg.data.datasets, shard_paths, cache, self.warn, balance=cfg.data.balance)
             for row in mixture_table(specs):
                 log.info("dataset %(dataset)s: %(shards)d shards, %(episodes)d episodes, %(frames)d frames, "
-                         "weight %(weight)g -> p = %(probability).4f", row)
+                         "weight %(weight)g -> p = %(probability).4f%(role)s",
+                         dict(row, role="" if row["action_loss"] else " (pointer only: no action loss)"))
         self.specs = specs = broadcast_object(specs, info)
         self.index_skipped = dict(self.warn.counts)
 

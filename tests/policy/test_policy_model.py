@@ -326,3 +326,52 @@ def test_wrist_position_weight_makes_a_wrong_reach_cost_more(batch_two_cams):
     cfg.flow.wrist_pos_weight = 0.0
     with pytest.raises(ValueError, match="wrist_pos_weight"):
         cfg.validate()
+
+
+def test_slow_prefix_moves_only_the_prefix_toward_holding_still():
+    """Slowed samples' prefix steps lie between the stay action and the demonstration (one alpha per
+    sample, spread over (0, 1)); the suffix and the unpicked samples are untouched."""
+    from services.policy.model.flow import prefix_mask, slow_prefix
+
+    B, h, A = 400, 32, 48
+    x, hold = torch.randn(B, h, A), torch.randn(B, A)
+    pre = prefix_mask(torch.full((B,), 4), h)
+    assert torch.equal(slow_prefix(x, pre, hold, 0.0, torch.Generator().manual_seed(0)), x)
+    y = slow_prefix(x, pre, hold, 0.5, torch.Generator().manual_seed(0))
+    assert torch.equal(y[:, 4:], x[:, 4:])
+    dy, dx = (y[:, :4] - hold[:, None]).flatten(1), (x[:, :4] - hold[:, None]).flatten(1)
+    a = (dy * dx).sum(1) / (dx * dx).sum(1)  # one alpha per sample fits every prefix value
+    torch.testing.assert_close(dy, a[:, None] * dx, atol=1e-5, rtol=1e-5)
+    slowed = ~torch.isclose(y[:, :4], x[:, :4]).all(-1).all(-1)
+    assert 0.4 < float(slowed.float().mean()) < 0.6
+    assert float(a[slowed].min()) >= 0 and float(a[slowed].max()) < 1 and float(a[slowed].std()) > 0.2
+
+
+def test_slow_prefix_training_needs_and_uses_the_stay_action(rtc_cfg, tiny_cfg, rng):
+    """With ``flow.slow_prefix_p`` the transform adds the normalised stay action (the same for every
+    state: holding still is zero motion) and the loss changes in training mode only."""
+    from services.policy.model import default_transform
+
+    cfg = copy.deepcopy(rtc_cfg)
+    cfg.flow.slow_prefix_p = 1.0
+    tf = default_transform(cfg)
+    items = [tf(raw_sample(cfg, rng)) for _ in range(2)]
+    assert "action_hold" in items[0] and np.allclose(items[0]["action_hold"], items[1]["action_hold"])
+    batch = tf.collate(items)
+    batch["delay"] = torch.tensor([5, 5])
+    model = build_model(cfg, seed=0)
+    randomize_zero_init(model)
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    with torch.no_grad():
+        base = build_model(rtc_cfg, seed=0)
+        base.load_state_dict(model.state_dict())
+        model.eval(), base.eval()
+        assert torch.equal(model.compute_loss(batch, generator=g()).cfm, base.compute_loss(batch, generator=g()).cfm)
+        model.train(), base.train()
+        assert not torch.equal(model.compute_loss(batch, generator=g()).cfm, base.compute_loss(batch, generator=g()).cfm)
+        with pytest.raises(KeyError, match="action_hold"):
+            model.compute_loss({k: v for k, v in batch.items() if k != "action_hold"}, generator=g())
+    with pytest.raises(ValueError, match="slow_prefix_p"):
+        bad = copy.deepcopy(rtc_cfg)
+        bad.flow.slow_prefix_p = 1.5
+        bad.validate()

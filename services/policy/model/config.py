@@ -232,6 +232,13 @@ class FlowConfig:
     wrist_pos_weight: float = 1.0
     deploy_delay: int = 4
     deploy_keep_steps: int = 12  # of 32 predicted steps, keep 12: 4 prefix + 8 executed
+    #: probability that a training sample's committed prefix is slowed down: moved toward holding
+    #: still (the relative "stay" action) by a factor alpha ~ U(0, 1), the suffix target unchanged.
+    #: Why: the prefix is the chunk's only sign of the current velocity, and in closed loop it is the
+    #: policy's own earlier plan; a plan that moves too little then makes the next one move too little,
+    #: down to a standstill above the object (session 19: `press_button` 3/20 with the prefix, 9/20
+    #: without it). Seen slowed, the model learns to leave a sluggish prefix for the demonstrated motion.
+    slow_prefix_p: float = 0.0
 
 
 #: where on a hand the reach starts: the wrist (the action's own origin) or the centroid of the five
@@ -319,6 +326,8 @@ class EgoSteerConfig:
             raise ValueError(f"drop_camera {i.drop_camera!r} is not one of {i.cameras}")
         if self.flow.wrist_pos_weight <= 0:
             raise ValueError("flow.wrist_pos_weight must be > 0")
+        if not 0.0 <= self.flow.slow_prefix_p <= 1.0:
+            raise ValueError("flow.slow_prefix_p must be in [0, 1]")
         if not 0 <= self.flow.train_max_delay < i.chunk_horizon:
             raise ValueError("train_max_delay must be in [0, chunk_horizon)")
         if self.world_model.grid % 2:

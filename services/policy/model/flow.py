@@ -57,6 +57,18 @@ def rtc_noisy_inputs(
     return x, eta_tok, ~pre
 
 
+def slow_prefix(x: torch.Tensor, prefix: torch.Tensor, hold: torch.Tensor, p: float,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """With probability ``p`` per sample, move the committed prefix steps of ``x`` (B, h, A) toward
+    the normalised stay action ``hold`` (B, A): ``hold + alpha (x - hold)``, alpha ~ U(0, 1).
+    ``prefix`` (B, h) marks the prefix steps; the rest of ``x`` is returned unchanged."""
+    B = x.shape[0]
+    pick = torch.rand(B, device=x.device, generator=generator) < p
+    alpha = torch.rand(B, device=x.device, generator=generator)
+    slowed = hold[:, None, :] + alpha.to(x.dtype)[:, None, None] * (x - hold[:, None, :])
+    return torch.where((prefix & pick[:, None])[..., None], slowed, x)
+
+
 def cfm_loss(
     velocity: torch.Tensor,
     actions: torch.Tensor,

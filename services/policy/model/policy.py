@@ -41,7 +41,7 @@ from torch import nn
 from services.policy.model.action_expert import ActionExpert
 from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
 from services.policy.model.config import EgoSteerConfig, get_config
-from services.policy.model.flow import cfm_loss, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta
+from services.policy.model.flow import cfm_loss, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta, slow_prefix
 from services.policy.model.reach import backproject, reach_features
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
 
@@ -245,6 +245,10 @@ class EgoSteerPolicy(nn.Module):
         eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
         x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
         rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
+        if fcfg.slow_prefix_p > 0 and self.training:
+            if "action_hold" not in batch:
+                raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (the transform of this config adds it)")
+            x = slow_prefix(x, ~suffix, rep(batch["action_hold"].to(x.device, x.dtype)), fcfg.slow_prefix_p, generator)
         v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), rep(self._pos_scale(batch)))
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
