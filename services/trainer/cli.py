@@ -72,19 +72,14 @@ def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], s
         ov["checkpoint.resume"] = resume
     w, sg = _kv(weights, "--weight"), _kv(segments, "--segments")
     po = set(pointer_only or [])
-    if po:
-        if shards:
-            named = {s.partition("=")[0] if ("=" in s and not s.startswith(("/", ".", "@"))) else "data" for s in shards}
-        else:
-            named = {d.get("name") for d in (base_datasets or [])}
-        unknown = sorted(po - named)
-        if unknown:
-            raise typer.BadParameter(f"--pointer-only names no dataset: {unknown} (datasets: {sorted(named)})")
+    groups: dict[str, list[str]] = {}
+    for s in shards:
+        name, _, pat = s.partition("=") if ("=" in s and not s.startswith(("/", ".", "@"))) else ("data", "", s)
+        groups.setdefault(name or "data", []).append(pat)
+    named = set(groups) if shards else {d.get("name") for d in (base_datasets or [])}
+    if po - named:
+        raise typer.BadParameter(f"--pointer-only names no dataset: {sorted(po - named)} (datasets: {sorted(named)})")
     if shards:
-        groups: dict[str, list[str]] = {}
-        for s in shards:
-            name, _, pat = s.partition("=") if ("=" in s and not s.startswith(("/", ".", "@"))) else ("data", "", s)
-            groups.setdefault(name or "data", []).append(pat)
         ov["data.datasets"] = [{"name": n, "shards": p, "weight": float(w.get(n, 1.0)), "segments": sg.get(n, "all"),
                                 "action_loss": n not in po} for n, p in groups.items()]
     elif (w or sg or po) and base_datasets:

@@ -52,8 +52,9 @@ class DatasetConfig:
     tasks: list[str] = field(default_factory=list)  # only episodes of these tasks (meta source.task); [] = all
     #: False: every chunk step of this dataset is masked out of L_CFM, so it trains the pointer (and
     #: the VLM heads) only. Why: the first seconds of many new scenes teach the pointer where the named
-    #: object is (53 -> 69 % of cells on new scenes), but as action data those barely-moving openings
-    #: were 29 % of the samples and cost the tasks that worked (session 18: 31 -> 16/120)
+    #: object is, but as action data those barely-moving openings cost the tasks that worked (session
+    #: 18: 31 -> 16/120). Measured in session 19: pointer-only they lift the pointer on new scenes
+    #: (53 -> 70 % of cells) and still cost as much in closed loop (15/120)
     action_loss: bool = True
 
 

@@ -247,7 +247,7 @@ class EgoSteerPolicy(nn.Module):
         rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
         if fcfg.slow_prefix_p > 0 and self.training:
             if "action_hold" not in batch:
-                raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (the transform of this config adds it)")
+                raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (this config's transform adds it)")
             x = slow_prefix(x, ~suffix, rep(batch["action_hold"].to(x.device, x.dtype)), fcfg.slow_prefix_p, generator)
         v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), rep(self._pos_scale(batch)))
         mask = batch.get("action_mask")

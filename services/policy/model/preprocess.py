@@ -415,7 +415,8 @@ class EgoSteerTransform:
             "action_mask": np.asarray(sample.get("action_mask", np.ones(i.chunk_horizon, bool)), dtype=bool),
         }
         if self.config.flow.slow_prefix_p > 0:  # the normalised "stay" action the slowed prefix moves toward
-            out["action_hold"] = self.norm_stats.normalize_action(to_relative(state_t, state_t[None]))[0].astype(np.float32)
+            stay = to_relative(state_t, state_t[None])[0]
+            out["action_hold"] = self.norm_stats.normalize_action(stay).astype(np.float32)
         if "delay" in sample:
             out["delay"] = np.int64(sample["delay"])
         fut = sample.get("future_images") or {}
