@@ -102,6 +102,15 @@ def change_frame(states: NDArray, T_new_ref: NDArray) -> NDArray:
     return flat.reshape(S.shape)
 
 
+def relative_stay() -> NDArray:
+    """(48,) the relative action that holds the current pose: no translation, identity rotations, the
+    fingertips where they are (``to_relative(s, s[None])[0]`` for every state s)."""
+    out = np.zeros(STATE_DIM)
+    for s in (LEFT, RIGHT):
+        out[s.all] = hand_vector(np.eye(4), np.zeros((5, 3)))
+    return out
+
+
 def to_relative(state_t: NDArray, future: NDArray) -> NDArray:
     """Relative action chunk (h, 48) from the current state (48,) and future absolute states (h, 48)."""
     s0 = np.asarray(state_t, dtype=np.float64)

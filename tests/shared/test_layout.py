@@ -48,6 +48,14 @@ def test_relative_of_current_state_is_identity():
     assert np.allclose(rel[:, L.LEFT.all], ident) and np.allclose(rel[:, L.RIGHT.all], ident)
 
 
+def test_relative_stay_holds_any_state():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        s0 = random_state(rng)
+        assert np.allclose(L.relative_stay(), L.to_relative(s0, s0[None])[0], atol=1e-9)
+        assert np.allclose(L.to_absolute(s0, L.relative_stay()[None])[0], s0, atol=1e-9)
+
+
 def test_relative_is_invariant_to_the_reference_frame():
     """Relative wrist motion does not depend on which frame the states are written in."""
     rng = np.random.default_rng(3)

@@ -60,7 +60,7 @@ from services.policy.model.config import (
 from services.policy.model.reach import normalised_intrinsics
 from services.policy.model.tokenizer import special_token_ids
 from shared.geometry import project_pinhole, transform_points
-from shared.layout import LEFT, RIGHT, ROTATION_MASK, STATE_DIM, change_frame, to_absolute, to_relative
+from shared.layout import LEFT, RIGHT, ROTATION_MASK, STATE_DIM, change_frame, relative_stay, to_absolute, to_relative
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -415,8 +415,7 @@ class EgoSteerTransform:
             "action_mask": np.asarray(sample.get("action_mask", np.ones(i.chunk_horizon, bool)), dtype=bool),
         }
         if self.config.flow.slow_prefix_p > 0:  # the normalised "stay" action the slowed prefix moves toward
-            stay = to_relative(state_t, state_t[None])[0]
-            out["action_hold"] = self.norm_stats.normalize_action(stay).astype(np.float32)
+            out["action_hold"] = self.norm_stats.normalize_action(relative_stay()).astype(np.float32)
         if "delay" in sample:
             out["delay"] = np.int64(sample["delay"])
         fut = sample.get("future_images") or {}
