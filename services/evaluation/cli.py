@@ -22,6 +22,10 @@ def eval_command(
     height: Annotated[int, typer.Option(help="render height")] = 120,
     prefix_mode: Annotated[str, typer.Option(help="rtc: chunks conditioned on the committed prefix (training-time RTC); "
                                                   "naive: unconditioned chunks with the prefix pasted (the no-RTC baseline)")] = "rtc",
+    condition_steps: Annotated[Optional[int], typer.Option(help="with --prefix-mode rtc: condition each chunk on at most the "
+                                                               "first N committed steps and paste the rest (default: all)")] = None,
+    keep_steps: Annotated[int, typer.Option(help="steps of each 32-step chunk the executor keeps: the committed prefix plus the "
+                                                 "new steps it executes (the paper: 12, i.e. 8 new steps per inference)")] = 12,
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (0: deterministic chunks; "
                                                               "default: the checkpoint's)")] = None,
     blend_steps: Annotated[int, typer.Option(help="cross-fade the first N new steps of each chunk from the previous plan "
@@ -54,6 +58,9 @@ def eval_command(
     if prefix_mode not in ("rtc", "naive"):
         typer.echo(f"error: --prefix-mode must be rtc or naive, got {prefix_mode!r}", err=True)
         raise typer.Exit(2)
+    if condition_steps is not None and (condition_steps < 0 or prefix_mode != "rtc"):
+        typer.echo("error: --condition-steps needs --prefix-mode rtc and N >= 0", err=True)
+        raise typer.Exit(2)
     console = Console()
     node = None
     if live:
@@ -71,6 +78,7 @@ def eval_command(
     else:
         cfg = EvalConfig(tasks=names, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                          video_dir=out / "videos" if videos else None, prefix_mode=prefix_mode,
+                         condition_steps=condition_steps, keep_steps=keep_steps,
                          noise_scale=noise_scale, max_time_s=max_time_s, blend_steps=blend_steps,
                          paraphrase=unseen_paraphrase if unseen_paraphrases else None, oracle_point=oracle_point)
         try:
@@ -82,6 +90,7 @@ def eval_command(
     _write_run(out, checkpoint, live=live, tasks=names, trials=trials, seed0=seed0, max_time_s=max_time_s,
                **({"served_id": served_id} if live else
                   {"latency_steps": latency_steps, "image_size": [width, height], "prefix_mode": prefix_mode,
+                   "condition_steps": condition_steps, "keep_steps": keep_steps,
                    "noise_scale": noise_scale, "blend_steps": blend_steps, "unseen_paraphrases": unseen_paraphrases,
                    "oracle_point": oracle_point}))
     log = out / "trials.jsonl"

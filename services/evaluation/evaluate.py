@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from services.evaluation.report import Trial, summarize
-from shared.layout import STATE_DIM
+from shared.layout import STATE_DIM, WRIST_POS_DIMS
 
 DEPLOY_DELAY = 4
 MOVED_M = 0.03  # a look-alike displaced by more than this was handled instead of (or with) the target
@@ -43,6 +43,10 @@ class EvalConfig:
     num_steps: int | None = None
     max_time_s: float | None = None  # cut trials short (tests); default: each task's time limit
     prefix_mode: str = "rtc"  # "naive": the no-RTC baseline (unconditioned chunks, prefix pasted)
+    #: with "rtc": condition each chunk on at most this many committed steps, paste the rest (None: all)
+    condition_steps: int | None = None
+    #: steps of each chunk the executor keeps (committed prefix + new steps); the paper deploys 12 of 32
+    keep_steps: int = 12
     noise_scale: float | None = None  # initial-noise scale at inference (default: the checkpoint's)
     blend_steps: int = 0  # executor seam blending (services.teleop.rtc): new steps cross-faded from the old plan
     #: steer every chunk with the simulator's true act point instead of the policy's own (act_point
@@ -218,7 +222,6 @@ class ExecutionTrace:
         return {"steps": self.steps, "pauses": self.pauses, **j}
 
 
-WRIST_POS_DIMS = np.r_[0:3, 24:27]
 
 
 class Evaluator:
@@ -239,7 +242,8 @@ class Evaluator:
 
             torch.set_num_threads(1)
             runtime = PolicyRuntime(checkpoint, device="cpu", num_steps=config.num_steps, max_frame_age_s=1.0,
-                                    prefix_mode=config.prefix_mode, noise_scale=config.noise_scale)
+                                    prefix_mode=config.prefix_mode, noise_scale=config.noise_scale,
+                                    condition_steps=config.condition_steps)
         self.config = config
         self.checkpoint = Path(checkpoint)
         self._instruction = ""
@@ -248,7 +252,10 @@ class Evaluator:
             if not runtime.config.act_point.enabled:
                 raise EvalError(f"{checkpoint} has no act point (act_point.enabled): --oracle-point cannot steer it")
             self.driver.point_source = lambda: true_point(self.stack.sim)
-        schedule = RtcSchedule(blend=config.blend_steps)  # delay 4: the deployment schedule whatever the latency
+        try:  # delay 4: the deployment schedule whatever the latency
+            schedule = RtcSchedule(keep=config.keep_steps, blend=config.blend_steps)
+        except ValueError as e:
+            raise EvalError(f"bad execution schedule: {e}") from None
         self.stack = RobotStack(image_size=config.image_size, policy=self.driver, arbiter=ArbiterConfig(schedule=schedule))
 
     def trial(self, task: str, seed: int) -> Trial:

@@ -171,9 +171,17 @@ class PolicyRuntime:
         model_id: str | None = None,
         prefix_mode: str = "rtc",
         noise_scale: float | None = None,
+        condition_steps: int | None = None,
     ) -> None:
         if prefix_mode not in PREFIX_MODES:
             raise ValueError(f"prefix_mode must be one of {PREFIX_MODES}, got {prefix_mode!r}")
+        if condition_steps is not None and condition_steps < 0:
+            raise ValueError(f"condition_steps must be >= 0 (or None: all committed steps), got {condition_steps}")
+        #: with "rtc": the chunk is conditioned on at most this many of the committed steps (the
+        #: first ones); the rest of the committed prefix is pasted as in "naive". None: all of them.
+        #: Why: conditioned on its whole committed plan the button hand stalls above the button (3/20),
+        #: unconditioned it presses (9/20) but the laptop and the box lose their commitment (session 19)
+        self.condition_steps = condition_steps
         #: "rtc": the chunk is sampled conditioned on the committed prefix (training-time RTC);
         #: "naive": sampled unconditioned and the prefix pasted over its first steps (the no-RTC
         #: baseline of the ablation: any delay is accepted, the seam shows up as boundary jerk)
@@ -350,13 +358,14 @@ class PolicyRuntime:
         batch["proprio_valid"] = torch.from_numpy(valid[None])
         state_t = item["state_t"]
         prefix_rel = to_relative(state_t, req.prefix) if req.delay else np.zeros((0, STATE_DIM))
-        conditioned = bool(req.delay) and self.prefix_mode == "rtc"
-        prefix = torch.from_numpy(self.transform.normalize_prefix(req.prefix, state_t))[None] if conditioned else None
+        k = req.delay if self.condition_steps is None else min(req.delay, self.condition_steps)
+        conditioned = bool(k) and self.prefix_mode == "rtc"
+        prefix = torch.from_numpy(self.transform.normalize_prefix(req.prefix[:k], state_t))[None] if conditioned else None
         t1 = time.perf_counter()
         with self._infer_lock:
             try:
                 out = self.model.sample_actions(
-                    batch, prefix=prefix, delay=req.delay if conditioned else 0, num_steps=self.num_steps,
+                    batch, prefix=prefix, delay=k if conditioned else 0, num_steps=self.num_steps,
                     generator=self._gen, noise_scale=self.noise_scale,
                     point=None if req.point is None else torch.tensor([req.point], dtype=torch.float32),
                 )
@@ -366,7 +375,7 @@ class PolicyRuntime:
                 raise RequestError("inference_error", f"{type(e).__name__}: {e}") from e
         rel = self.transform.norm_stats.unnormalize_action(out.actions[0].cpu().numpy().astype(np.float64))
         if conditioned:
-            err = float(np.abs(rel[: req.delay] - prefix_rel).max())
+            err = float(np.abs(rel[:k] - prefix_rel[:k]).max())
             if err > 1e-3:  # the sampler holds the prefix exactly; anything else is a bug upstream
                 self.rejects["inference_error"] += 1
                 raise RequestError("inference_error", f"chunk prefix deviates from the committed prefix by {err}")
@@ -417,6 +426,7 @@ class PolicyRuntime:
                 "cameras": list(self.cameras),
                 "max_delay": self.max_delay,
                 "prefix_mode": self.prefix_mode,
+                "condition_steps": self.condition_steps,
                 "num_steps": self.num_steps,
                 "noise_scale": self.noise_scale,
                 "horizon": self.config.inputs.chunk_horizon,

@@ -43,6 +43,20 @@ def test_refusals_before_any_trial(fixed_checkpoint, tmp_path):
             check_checkpoint(bad, 4)
     with pytest.raises(EvalError, match="not a checkpoint"):
         check_checkpoint(tmp_path / "missing", 4)
+    for keep in (4, 33):  # the kept steps must hold the committed prefix and one new step, within the chunk
+        with pytest.raises(EvalError, match="execution schedule"):
+            Evaluator(fixed_checkpoint, EvalConfig(tasks=["press_button"], keep_steps=keep))
+
+
+def test_keep_steps_sets_how_many_new_steps_each_chunk_executes(fixed_checkpoint):
+    """The paper keeps 12 of 32 steps (8 new per inference); keeping 20 executes 16 new steps of every
+    chunk, still without a pause."""
+    for keep in (12, 20):
+        trials, _ = Evaluator(fixed_checkpoint, EvalConfig(tasks=["press_button"], trials=1, max_time_s=2.0,
+                                                           keep_steps=keep)).run()
+        ex = trials[0].extra["executor"]
+        assert ex["idle_ticks"] == 0 and ex["chunks"] >= 1
+        assert ex["chunks"] == -(-ex["executed"] // (keep - 4)), ex  # each chunk ran keep - 4 new steps (the last cut short)
 
 
 def test_a_crashing_trial_is_recorded_and_evaluation_goes_on(fixed_checkpoint, tmp_path):

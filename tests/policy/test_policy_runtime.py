@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -231,3 +233,28 @@ def test_noise_scale_zero_gives_deterministic_chunks_and_bad_scales_are_refused(
     for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match="noise_scale"):
             PolicyRuntime(ckpt_dir, device="cpu", noise_scale=bad)
+
+
+def test_condition_steps_conditions_on_the_first_committed_steps_and_pastes_the_rest(ckpt_dir):
+    """condition_steps=k: the chunk is the one a request committing only its first k steps gets, with
+    the whole committed prefix pasted over its first steps; k=0 is the naive mode; k < 0 is refused."""
+    def runtime(**kw):
+        clock = FakeClock()
+        r = PolicyRuntime(ckpt_dir, robot_id="sim0", device="cpu", clock=clock, num_steps=3, noise_scale=0.0, **kw)
+        r.fake_clock = clock
+        feed(r)
+        r.set_instruction("pick up the cup")
+        return r
+
+    full, two, zero, naive = runtime(), runtime(condition_steps=2), runtime(condition_steps=0), runtime(prefix_mode="naive")
+    req = request(step=120, delay=4)
+    short = dataclasses.replace(req, delay=2, prefix=req.prefix[:2])
+    a = two.infer(req)
+    ref = full.infer(short)
+    np.testing.assert_array_equal(a.actions[:4], a.prefix)  # all four committed steps still hold
+    np.testing.assert_allclose(a.actions[4:], ref.actions[4:], atol=1e-6)
+    assert np.abs(a.actions[4:] - full.infer(req).actions[4:]).max() > 1e-4  # conditioning on 4 differs
+    np.testing.assert_allclose(zero.infer(req).actions, naive.infer(req).actions, atol=1e-6)
+    assert two.status()["condition_steps"] == 2 and full.status()["condition_steps"] is None
+    with pytest.raises(ValueError, match="condition_steps"):
+        PolicyRuntime(ckpt_dir, device="cpu", condition_steps=-1)
