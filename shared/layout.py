@@ -52,6 +52,9 @@ ROTATION_MASK = np.zeros(STATE_DIM, dtype=bool)
 ROTATION_MASK[LEFT.wrist_rot6d] = True
 ROTATION_MASK[RIGHT.wrist_rot6d] = True
 
+#: The six wrist-position dimensions, left then right (the order of ``NormStats.wrist_pos_scale``).
+WRIST_POS_DIMS = np.r_[np.arange(STATE_DIM)[LEFT.wrist_pos], np.arange(STATE_DIM)[RIGHT.wrist_pos]]
+
 #: Human-readable name of every dimension, e.g. ``right.fingertip.index.y``.
 DIM_NAMES: tuple[str, ...] = tuple(
     f"{hand}.{part}"

@@ -375,3 +375,30 @@ def test_slow_prefix_training_needs_and_uses_the_stay_action(rtc_cfg, tiny_cfg, 
         bad = copy.deepcopy(rtc_cfg)
         bad.flow.slow_prefix_p = 1.5
         bad.validate()
+
+
+def test_drift_prefix_moves_only_the_prefix_wrist_positions_along_a_ramp():
+    """Drifted samples' prefix wrist positions move by (k + 1) / d of one offset per sample, in metres
+    through the position scale; the other 42 dims, the suffix and the unpicked samples are untouched."""
+    from services.policy.model.flow import drift_prefix, prefix_mask
+    from shared.layout import WRIST_POS_DIMS
+
+    B, h, A, d = 2000, 32, 48, 4
+    x = torch.randn(B, h, A)
+    scale = torch.full((B, 6), 5.0)  # 5 normalised units per metre
+    pre = prefix_mask(torch.full((B,), d), h)
+    assert torch.equal(drift_prefix(x, pre, scale, 0.0, 0.01, torch.Generator().manual_seed(0)), x)
+    y = drift_prefix(x, pre, scale, 0.5, 0.01, torch.Generator().manual_seed(0))
+    assert torch.equal(y[:, d:], x[:, d:])
+    others = torch.ones(A, dtype=torch.bool)
+    others[torch.as_tensor(WRIST_POS_DIMS)] = False
+    assert torch.equal(y[..., others], x[..., others])
+    dx = (y - x)[:, :d][..., torch.as_tensor(WRIST_POS_DIMS)]  # (B, d, 6)
+    moved = dx.abs().amax((1, 2)) > 0
+    assert 0.45 < float(moved.float().mean()) < 0.55
+    ramp = torch.arange(1, d + 1).float() / d
+    torch.testing.assert_close(dx[moved], ramp[None, :, None] * dx[moved][:, -1:, :], atol=1e-5, rtol=1e-5)
+    end_m = dx[moved][:, -1] / 5.0  # the last prefix step's offset, in metres
+    assert abs(float(end_m.std()) - 0.01) < 0.001 and abs(float(end_m.mean())) < 0.001
+    none = prefix_mask(torch.zeros(B, dtype=torch.long), h)  # d = 0: no prefix, nothing to drift
+    assert torch.equal(drift_prefix(x, none, scale, 1.0, 0.01, torch.Generator().manual_seed(0)), x)

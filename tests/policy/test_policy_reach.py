@@ -256,3 +256,38 @@ def test_reach_fraction_one_moves_the_named_wrist_exactly_onto_the_point():
     batch.pop("action_pos_scale")
     with pytest.raises(KeyError, match="action_pos_scale"):
         model.sample_actions(batch)
+
+
+def test_prefix_drift_changes_the_training_loss_only_and_needs_the_position_scale():
+    """``flow.prefix_drift_p`` perturbs the committed prefix in training mode only (eval losses are
+    identical to the model without it) and is refused without ``act_point.reach_fraction``."""
+    import copy
+
+    cfg = _cfg()
+    cfg.act_point.reach_fraction = True
+    cfg.flow.train_max_delay = 5
+    drift = copy.deepcopy(cfg)
+    drift.flow.prefix_drift_p = 1.0
+    drift.validate()
+    rng = np.random.default_rng(3)
+    tf = default_transform(drift)
+    s = raw_sample(drift, rng)
+    s["act_point"] = np.array([0.05, -0.02, 0.5])
+    batch = tf.collate([tf(s)])
+    batch["delay"] = torch.tensor([5])
+    model, base = build_model(drift, seed=0), build_model(cfg, seed=0)
+    randomize_zero_init(model)
+    base.load_state_dict(model.state_dict())
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    with torch.no_grad():
+        model.eval(), base.eval()
+        assert torch.equal(model.compute_loss(batch, generator=g()).cfm, base.compute_loss(batch, generator=g()).cfm)
+        model.train(), base.train()
+        assert not torch.equal(model.compute_loss(batch, generator=g()).cfm, base.compute_loss(batch, generator=g()).cfm)
+    bad = get_config("egosteer-tiny")
+    bad.flow.prefix_drift_p = 0.5
+    with pytest.raises(ValueError, match="reach_fraction"):
+        bad.validate()
+    bad.flow.prefix_drift_p = 1.5
+    with pytest.raises(ValueError, match="prefix_drift_p"):
+        bad.validate()

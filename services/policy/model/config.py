@@ -239,6 +239,15 @@ class FlowConfig:
     #: down to a standstill above the object (session 19: `press_button` 3/20 with the prefix, 9/20
     #: without it). Seen slowed, the model learns to leave a sluggish prefix for the demonstrated motion.
     slow_prefix_p: float = 0.0
+    #: probability that a training sample's committed prefix drifts: both wrists' positions move off the
+    #: demonstration along a ramp that reaches a random offset ~ N(0, prefix_drift_m^2) per axis at the
+    #: last prefix step, the suffix target unchanged (needs ``act_point.reach_fraction``, whose
+    #: ``action_pos_scale`` converts metres). Why: conditioned on its own earlier plan the button hand
+    #: rises 0.5-1 cm over each chunk's first new steps and only then plans the press, which it never
+    #: executes (session 20: unconditioned chunks of the same observations go straight down); seen
+    #: drifting the wrong way, the model learns to return to the demonstrated path instead of going on.
+    prefix_drift_p: float = 0.0
+    prefix_drift_m: float = 0.01
 
 
 #: where on a hand the reach starts: the wrist (the action's own origin) or the centroid of the five
@@ -328,6 +337,10 @@ class EgoSteerConfig:
             raise ValueError("flow.wrist_pos_weight must be > 0")
         if not 0.0 <= self.flow.slow_prefix_p <= 1.0:
             raise ValueError("flow.slow_prefix_p must be in [0, 1]")
+        if not 0.0 <= self.flow.prefix_drift_p <= 1.0 or self.flow.prefix_drift_m < 0:
+            raise ValueError("flow.prefix_drift_p must be in [0, 1] and flow.prefix_drift_m >= 0")
+        if self.flow.prefix_drift_p > 0 and not self.act_point.reach_fraction:
+            raise ValueError("flow.prefix_drift_p converts metres with action_pos_scale: set act_point.reach_fraction")
         if not 0 <= self.flow.train_max_delay < i.chunk_horizon:
             raise ValueError("train_max_delay must be in [0, chunk_horizon)")
         if self.world_model.grid % 2:

@@ -14,6 +14,7 @@ from typing import Callable
 import torch
 
 from services.policy.model.config import FlowConfig
+from shared.layout import WRIST_POS_DIMS
 
 
 def sample_eta(
@@ -67,6 +68,25 @@ def slow_prefix(x: torch.Tensor, prefix: torch.Tensor, hold: torch.Tensor, p: fl
     alpha = torch.rand(B, device=x.device, generator=generator)
     slowed = hold[:, None, :] + alpha.to(x.dtype)[:, None, None] * (x - hold[:, None, :])
     return torch.where((prefix & pick[:, None])[..., None], slowed, x)
+
+
+def drift_prefix(x: torch.Tensor, prefix: torch.Tensor, pos_scale: torch.Tensor, p: float, sigma_m: float,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """With probability ``p`` per sample, move the wrist positions of the committed prefix steps of
+    ``x`` (B, h, A) off the demonstration along a ramp: prefix step k of d gets ``(k + 1) / d * delta``,
+    delta ~ N(0, sigma_m^2) metres per axis and wrist, converted by ``pos_scale`` (B, 6: normalised
+    units per metre of ``WRIST_POS_DIMS``). ``prefix`` (B, h) marks the prefix steps (the first d of
+    each row); the rest of ``x`` is returned unchanged."""
+    B = x.shape[0]
+    pick = (torch.rand(B, device=x.device, generator=generator) < p) & prefix.any(1)
+    delta = torch.randn(B, 6, device=x.device, generator=generator) * sigma_m * pos_scale.to(x.device).float()
+    d = prefix.sum(1).clamp_min(1).float()  # (B,)
+    k = torch.arange(x.shape[1], device=x.device).float()
+    ramp = ((k[None] + 1) / d[:, None]) * (prefix & pick[:, None]).float()  # (B, h), 0 outside picked prefixes
+    out = x.clone()
+    dims = torch.as_tensor(WRIST_POS_DIMS, device=x.device)
+    out[..., dims] = x[..., dims] + (ramp[..., None] * delta[:, None, :]).to(x.dtype)
+    return out
 
 
 def cfm_loss(

@@ -41,7 +41,8 @@ from torch import nn
 from services.policy.model.action_expert import ActionExpert
 from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
 from services.policy.model.config import EgoSteerConfig, get_config
-from services.policy.model.flow import cfm_loss, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta, slow_prefix
+from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta,
+                                        slow_prefix)
 from services.policy.model.reach import backproject, reach_features
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
 
@@ -249,6 +250,8 @@ class EgoSteerPolicy(nn.Module):
             if "action_hold" not in batch:
                 raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (this config's transform adds it)")
             x = slow_prefix(x, ~suffix, rep(batch["action_hold"].to(x.device, x.dtype)), fcfg.slow_prefix_p, generator)
+        if fcfg.prefix_drift_p > 0 and self.training:
+            x = drift_prefix(x, ~suffix, rep(self._pos_scale(batch)), fcfg.prefix_drift_p, fcfg.prefix_drift_m, generator)
         v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), rep(self._pos_scale(batch)))
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None

@@ -60,7 +60,7 @@ from services.policy.model.config import (
 from services.policy.model.reach import normalised_intrinsics
 from services.policy.model.tokenizer import special_token_ids
 from shared.geometry import project_pinhole, transform_points
-from shared.layout import LEFT, RIGHT, ROTATION_MASK, STATE_DIM, change_frame, relative_stay, to_absolute, to_relative
+from shared.layout import ROTATION_MASK, STATE_DIM, WRIST_POS_DIMS, change_frame, relative_stay, to_absolute, to_relative
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -111,7 +111,7 @@ class NormStats:
     def wrist_pos_scale(self) -> NDArray:
         """(6,) float32 d(normalised action) / d(metre) of the left and right wrist positions (the
         reach fraction's unit conversion, :class:`~services.policy.model.config.ActPointConfig`)."""
-        dims = np.r_[np.arange(STATE_DIM)[LEFT.wrist_pos], np.arange(STATE_DIM)[RIGHT.wrist_pos]]
+        dims = WRIST_POS_DIMS
         return (2.0 / np.maximum(self.action_q99[dims] - self.action_q01[dims], _NORM_EPS)).astype(np.float32)
 
     def normalize_state(self, s: NDArray) -> NDArray:
