@@ -1,0 +1,84 @@
+"""Closed loop, chunk by chunk: what the policy plans for the instructed wrist, conditioned on its
+committed prefix (training-time RTC, what the executor runs) and unconditioned on the same observation.
+
+Why: an evaluation says a hand stalls above its target; this says why. At every ``--every``-th
+inference of one in-process trial (``egosteer eval``'s own stack and schedule) the same request is
+answered twice, once as the executor asks (delay 4, conditioned on the committed prefix) and once
+with no prefix, and the instructed wrist's planned world-frame motion is printed: height change at
+chunk steps 4, 8, 12, 16, 24 and 32 (cm, + is up) and the horizontal move at step 32. Only the
+conditioned chunk is executed, so the trial is the one ``egosteer eval`` runs.
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/chunk_probe.py --checkpoint CK --task press_button --seed 10000
+
+Session 20 (``dt_a``, ``press_button`` seed 10000): hovering above the button, each conditioned chunk
+first rises 0.5-1.2 cm and plans the press only after step 16, which the executor (8 new steps per
+chunk) never reaches; the unconditioned chunk of the same observation goes down 4-6 cm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+
+STEPS = (3, 7, 11, 15, 23, 31)  # chunk indices printed (steps 4, 8, ..., 32)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--seed", type=int, default=10_000)
+    ap.add_argument("--every", type=int, default=3, help="probe every N-th inference")
+    ap.add_argument("--noise-scale", type=float, default=0.0)
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--height", type=int, default=96)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+
+    import torch
+
+    from services.evaluation.evaluate import EvalConfig, Evaluator
+    from services.policy.runtime import PolicyRuntime
+    from shared.layout import HAND_SLICES, to_absolute
+
+    torch.set_num_threads(args.threads)
+    rt = PolicyRuntime(args.checkpoint, device="cpu", max_frame_age_s=1.0, noise_scale=args.noise_scale)
+    cfg = EvalConfig(tasks=[args.task], trials=1, seed0=args.seed, image_size=(args.width, args.height),
+                     noise_scale=args.noise_scale)
+    ev = Evaluator(args.checkpoint, cfg, runtime=rt)
+    executed = rt.infer
+    count = [0]
+
+    def world_motion(chunk, side: str, R: np.ndarray) -> np.ndarray:
+        """(32, 3) cm: the planned wrist position minus the current one, in the world frame."""
+        hs = HAND_SLICES[side]
+        st = np.asarray(chunk.reference_state, np.float64)
+        ab = to_absolute(st, np.asarray(chunk.actions, np.float64))
+        return 100 * (ab[:, hs.wrist_pos] - st[hs.wrist_pos]) @ R  # T_c_w is world-to-camera: d_w = R^T d_c
+
+    def infer(req):
+        chunk = executed(req)
+        count[0] += 1
+        if req.delay and count[0] % args.every == 0:
+            free = executed(dataclasses.replace(req, delay=0, prefix=np.zeros((0, req.prefix.shape[1]))))
+            sim = ev.stack.sim
+            hand = sim.privileged().get("hand")
+            sides = [hand] if hand in ("left", "right") else ["left", "right"]
+            R = np.asarray(sim.camera_calibration("head")[1])[:3, :3]
+            for side in sides:
+                a, b = world_motion(chunk, side, R), world_motion(free, side, R)
+                dz = lambda m: " ".join(f"{m[j, 2]:+5.1f}" for j in STEPS)  # noqa: E731
+                xy = lambda m: f"({m[31, 0]:+5.1f}, {m[31, 1]:+5.1f})"  # noqa: E731
+                print(f"step {req.step:4d} {side:5s} dz rtc [{dz(a)}] xy@32 {xy(a)} | free [{dz(b)}] xy@32 {xy(b)}",
+                      flush=True)
+        return chunk
+
+    rt.infer = infer
+    tr = ev.trial(args.task, args.seed)
+    print(f"{args.task} seed {args.seed}: {tr.reason}, closest reach {100 * tr.extra.get('closest_approach_m', float('nan')):.1f} cm")
+
+
+if __name__ == "__main__":
+    main()
