@@ -6,7 +6,9 @@ inference of one in-process trial (``egosteer eval``'s own stack and schedule) t
 answered twice, once as the executor asks (delay 4, conditioned on the committed prefix) and once
 with no prefix, and the instructed wrist's planned world-frame motion is printed: height change at
 chunk steps 4, 8, 12, 16, 24 and 32 (cm, + is up) and the horizontal move at step 32. Only the
-conditioned chunk is executed, so the trial is the one ``egosteer eval`` runs.
+conditioned chunk is executed, so at ``--noise-scale 0`` (the default) the trial is the one
+``egosteer eval`` runs; with noise the extra inference draws from the same generator and the trial
+differs.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/chunk_probe.py --checkpoint CK --task press_button --seed 10000
 
