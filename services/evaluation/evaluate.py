@@ -222,8 +222,6 @@ class ExecutionTrace:
         return {"steps": self.steps, "pauses": self.pauses, **j}
 
 
-
-
 class Evaluator:
     """Holds one robot stack and one policy runtime across trials."""
 

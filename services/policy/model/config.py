@@ -243,7 +243,7 @@ class FlowConfig:
     #: demonstration along a ramp that reaches a random offset ~ N(0, prefix_drift_m^2) per axis at the
     #: last prefix step, the suffix target unchanged (needs ``act_point.reach_fraction``, whose
     #: ``action_pos_scale`` converts metres). Why: conditioned on its own earlier plan the button hand
-    #: rises 0.5-1 cm over each chunk's first new steps and only then plans the press, which it never
+    #: rises 0.3-1.2 cm over each chunk's first new steps and only then plans the press, which it never
     #: executes (session 20: unconditioned chunks of the same observations go straight down); seen
     #: drifting the wrong way, the model learns to return to the demonstrated path instead of going on.
     prefix_drift_p: float = 0.0

@@ -111,8 +111,8 @@ class NormStats:
     def wrist_pos_scale(self) -> NDArray:
         """(6,) float32 d(normalised action) / d(metre) of the left and right wrist positions (the
         reach fraction's unit conversion, :class:`~services.policy.model.config.ActPointConfig`)."""
-        dims = WRIST_POS_DIMS
-        return (2.0 / np.maximum(self.action_q99[dims] - self.action_q01[dims], _NORM_EPS)).astype(np.float32)
+        d = WRIST_POS_DIMS
+        return (2.0 / np.maximum(self.action_q99[d] - self.action_q01[d], _NORM_EPS)).astype(np.float32)
 
     def normalize_state(self, s: NDArray) -> NDArray:
         return self._norm(np.asarray(s, dtype=np.float64), self.state_q01, self.state_q99)
