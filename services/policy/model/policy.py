@@ -250,9 +250,10 @@ class EgoSteerPolicy(nn.Module):
             if "action_hold" not in batch:
                 raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (this config's transform adds it)")
             x = slow_prefix(x, ~suffix, rep(batch["action_hold"].to(x.device, x.dtype)), fcfg.slow_prefix_p, generator)
+        pos_scale = rep(self._pos_scale(batch))
         if fcfg.prefix_drift_p > 0 and self.training:
-            x = drift_prefix(x, ~suffix, rep(self._pos_scale(batch)), fcfg.prefix_drift_p, fcfg.prefix_drift_m, generator)
-        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), rep(self._pos_scale(batch)))
+            x = drift_prefix(x, ~suffix, pos_scale, fcfg.prefix_drift_p, fcfg.prefix_drift_m, generator)
+        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), pos_scale)
         mask = batch.get("action_mask")
         mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
         l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n, self._cfm_dim_weights())
