@@ -4,7 +4,9 @@ Layout (``run_dir/checkpoints``)::
 
     step_000100/
         policy/            save_checkpoint layout (config, safetensors, tokenizer, norm stats):
-                           the policy server and the next stage load it as is
+                           the policy server and the next stage load it as is; with
+                           ``optim.ema_decay`` these are the averaged weights
+        policy_raw/        with ``optim.ema_decay`` only: the live (not averaged) weights
         train/             torch.distributed.checkpoint of model + optimizer (sharded writes; loads
                            into another world size, DCP reshards)
         data/rank_00000.json   the consumed state of each data stream of that rank
@@ -84,7 +86,7 @@ def export_policy(directory: Path, model: torch.nn.Module, transform: Any, info:
 
 def save_training_checkpoint(run_dir: str | Path, step: int, *, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                              transform: Any, info: DistInfo, data_state: dict[str, Any], trainer_state: dict[str, Any],
-                             metadata: dict[str, Any], keep: int) -> Path:
+                             metadata: dict[str, Any], keep: int, ema: Any = None) -> Path:
     """Write a complete checkpoint (all ranks call this); returns its final directory."""
     import torch.distributed.checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import get_state_dict
@@ -97,11 +99,20 @@ def save_training_checkpoint(run_dir: str | Path, step: int, *, model: torch.nn.
         (tmp / "data").mkdir(parents=True)
     barrier(info)
     msd, osd = get_state_dict(model, optimizer)
+    state: dict[str, Any] = {"model": msd, "optim": osd}
+    if ema is not None:
+        state["ema"] = ema.state_dict()
     with warnings.catch_warnings():  # "assuming the intent is to save in a single process": it is
         warnings.filterwarnings("ignore", message="torch.distributed is disabled")
-        dcp.save({"model": msd, "optim": osd}, checkpoint_id=str(tmp / "train"), no_dist=not info.distributed)
+        dcp.save(state, checkpoint_id=str(tmp / "train"), no_dist=not info.distributed)
     (tmp / "data" / f"rank_{info.rank:05d}.json").write_text(json.dumps(data_state))
-    export_policy(tmp / "policy", model, transform, info, metadata)
+    if ema is None:
+        export_policy(tmp / "policy", model, transform, info, metadata)
+    else:
+        export_policy(tmp / "policy_raw", model, transform, info, {**metadata, "weights": "live"})
+        with ema.swapped_in(model):
+            export_policy(tmp / "policy", model, transform, info,
+                          {**metadata, "weights": f"ema (decay {ema.decay}, {ema.updates} updates)"})
     barrier(info)
     if info.is_main:
         (tmp / "trainer.json").write_text(json.dumps(trainer_state, indent=1, default=str))
@@ -124,8 +135,10 @@ def _prune(root: Path, keep: int) -> None:
 
 
 def load_training_checkpoint(directory: Path, *, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                             info: DistInfo) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """Restore model and optimizer in place; returns (trainer state, this rank's data state or None)."""
+                             info: DistInfo, ema: Any = None) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Restore model, optimizer (and the EMA, when given and saved) in place; returns (trainer state,
+    this rank's data state or None). A checkpoint written without an EMA starts it from the restored
+    weights."""
     import torch.distributed.checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
 
@@ -142,13 +155,22 @@ def load_training_checkpoint(directory: Path, *, model: torch.nn.Module, optimiz
     state = osd.get("state", {})
     for fqn in [f for f, st in state.items() if any(f"optim.state.{f}.{k}" not in saved for k in st)]:
         del state[fqn]
-    sd = {"model": msd, "optim": osd}
+    sd: dict[str, Any] = {"model": msd, "optim": osd}
+    saved_ema = ema is not None and all(f"ema.{n}" in saved for n in ema.names)
+    if saved_ema:
+        sd["ema"] = ema.state_dict()  # loaded in place into the shadow tensors
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="torch.distributed is disabled")
         dcp.load(sd, checkpoint_id=str(directory / "train"), no_dist=not info.distributed)
     set_state_dict(model, optimizer, model_state_dict=sd["model"], optim_state_dict=sd["optim"],
                    options=StateDictOptions(strict=False))  # model keys were checked above
     trainer_state = json.loads((directory / "trainer.json").read_text())
+    if ema is not None:
+        if saved_ema:
+            ema.updates = int(trainer_state.get("ema_updates", 0))
+        else:
+            log.warning("%s has no EMA weights: the average starts from the resumed weights", directory)
+            ema.load_state_dict(dict(model.named_parameters()), 0)
     dp = directory / "data" / f"rank_{info.rank:05d}.json"
     data_state = json.loads(dp.read_text()) if dp.is_file() else None
     return trainer_state, data_state

@@ -120,6 +120,7 @@ class OptimConfig:
     betas: tuple[float, float] = (0.9, 0.95)
     eps: float = 1e-8
     clip_grad_norm: float = 1.0
+    ema_decay: float | None = None  # export an EMA of the weights as the policy (e.g. 0.999); None: off
 
 
 @dataclass
@@ -196,6 +197,8 @@ class TrainConfig:
         for k in ("warmup_steps", "freeze_backbone_steps", "backbone_warmup_steps"):
             if getattr(o, k) < 0:
                 raise ConfigError(f"optim.{k} must be >= 0")
+        if o.ema_decay is not None and not 0 <= o.ema_decay < 1:
+            raise ConfigError(f"optim.ema_decay must be in [0, 1) or null, not {o.ema_decay}")
         if not 0 < dt.keep_prob <= 1:
             raise ConfigError("data.keep_prob must be in (0, 1]")
         if dt.streams < 1 or dt.num_workers < 0:

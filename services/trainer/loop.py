@@ -245,6 +245,11 @@ class Trainer:
         o = cfg.optim
         self.optimizer = torch.optim.AdamW(param_groups(self.model, o.weight_decay), lr=0.0, betas=o.betas, eps=o.eps,
                                            fused=self.device.type == "cuda" or None)
+        self.ema = None
+        if o.ema_decay is not None:
+            from services.trainer.ema import WeightEMA
+
+            self.ema = WeightEMA(self.model, o.ema_decay)
         self.step = 0
         self.samples_seen = 0
         self.nonfinite_steps = 0
@@ -254,7 +259,8 @@ class Trainer:
             # the backbone: freeze as during the last completed step, so the structures match.
             done = int(json.loads((resume / "trainer.json").read_text())["step"])
             self.freeze.apply(self.schedule.backbone_frozen(max(done - 1, 0)))
-            ts, data_state = load_training_checkpoint(resume, model=self.model, optimizer=self.optimizer, info=info)
+            ts, data_state = load_training_checkpoint(resume, model=self.model, optimizer=self.optimizer, info=info,
+                                                      ema=self.ema)
             self.step, self.samples_seen = int(ts["step"]), int(ts["samples_seen"])
             self.nonfinite_steps = int(ts.get("nonfinite_steps", 0))
             log.info("resumed from %s at step %d", resume, self.step)
@@ -404,6 +410,8 @@ class Trainer:
                 gnorm_f = float(gnorm)
                 if math.isfinite(gnorm_f):
                     opt.step()
+                    if self.ema is not None:
+                        self.ema.update(model)
                 else:  # a bad batch must not end (or poison) a long run: skip the update, count it
                     self.nonfinite_steps += 1
                     log.warning("step %d: non-finite gradient norm, update skipped (%d so far)", step, self.nonfinite_steps)
@@ -486,11 +494,11 @@ class Trainer:
                 "train_max_delay": self.model_cfg.flow.train_max_delay, "train_config": cfg.to_dict()}
         ts = {"step": self.step, "samples_seen": self.samples_seen, "world": self.info.world,
               "nonfinite_steps": self.nonfinite_steps, "recipe": cfg.recipe, "config": cfg.to_dict(),
-              "skipped": self.feed.skipped()}
+              "skipped": self.feed.skipped(), "ema_updates": self.ema.updates if self.ema is not None else None}
         t0 = time.perf_counter()
         d = save_training_checkpoint(self.run_dir, self.step, model=self.model, optimizer=self.optimizer,
                                      transform=self.transform, info=self.info, data_state=self.feed.state_dict(),
-                                     trainer_state=ts, metadata=meta, keep=cfg.checkpoint.keep)
+                                     trainer_state=ts, metadata=meta, keep=cfg.checkpoint.keep, ema=self.ema)
         if self.info.is_main:
             log.info("checkpoint %s (%.1f s)", d, time.perf_counter() - t0)
         return d
