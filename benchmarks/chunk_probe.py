@@ -5,7 +5,9 @@ Why: an evaluation says a hand stalls above its target; this says why. At every 
 inference of one in-process trial (``egosteer eval``'s own stack and schedule) the same request is
 answered twice, once as the executor asks (delay 4, conditioned on the committed prefix) and once
 with no prefix, and the instructed wrist's planned world-frame motion is printed: height change at
-chunk steps 4, 8, 12, 16, 24 and 32 (cm, + is up) and the horizontal move at step 32. Only the
+chunk steps 4, 8, 12, 16, 24 and 32 (cm, + is up) and the horizontal move at step 32, with the
+hand's thumb-index fingertip distance now and as planned at step 12 (a closing hand shrinks it) and,
+for tasks with one target, where the palm is from the target (world, cm). Only the
 conditioned chunk is executed, so at ``--noise-scale 0`` (the default) the trial is the one
 ``egosteer eval`` runs; with noise the extra inference draws from the same generator and the trial
 differs.
@@ -69,11 +71,20 @@ def main() -> None:
             hand = sim.privileged().get("hand")
             sides = [hand] if hand in ("left", "right") else ["left", "right"]
             R = np.asarray(sim.camera_calibration("head")[1])[:3, :3]
+            target = sim.task.roles().get("target") if sim.task is not None else None
             for side in sides:
                 a, b = world_motion(chunk, side, R), world_motion(free, side, R)
+                hs = HAND_SLICES[side]
+                tips = lambda v: np.asarray(v, np.float64)[hs.fingertips].reshape(5, 3)  # noqa: E731
+                aperture = lambda v: 100 * float(np.linalg.norm(tips(v)[0] - tips(v)[1]))  # noqa: E731
+                plan12 = to_absolute(np.asarray(chunk.reference_state, np.float64), np.asarray(chunk.actions, np.float64))[11]
+                off = f" thumb-index {aperture(chunk.reference_state):4.1f} -> {aperture(plan12):4.1f} cm"
+                if isinstance(target, str):  # where the palm is, from the target (world, cm)
+                    o = 100 * (sim.world.palm(side) - sim.world.pos(target))
+                    off += f" palm-target ({o[0]:+5.1f}, {o[1]:+5.1f}, {o[2]:+5.1f})"
                 dz = lambda m: " ".join(f"{m[j, 2]:+5.1f}" for j in STEPS)  # noqa: E731
                 xy = lambda m: f"({m[31, 0]:+5.1f}, {m[31, 1]:+5.1f})"  # noqa: E731
-                print(f"step {req.step:4d} {side:5s} dz rtc [{dz(a)}] xy@32 {xy(a)} | free [{dz(b)}] xy@32 {xy(b)}",
+                print(f"step {req.step:4d} {side:5s} dz rtc [{dz(a)}] xy@32 {xy(a)} | free [{dz(b)}] xy@32 {xy(b)}{off}",
                       flush=True)
         return chunk
 
