@@ -3,8 +3,9 @@
 Flow-matching and diffusion policies are sampled in closed loop, where a checkpoint's last few
 hundred updates decide much of its behaviour: two checkpoints of one run, 500 steps apart, can differ
 by a third of their trials (benchmarks/README.md, session 20). Averaging the weights over the last
-~1/(1 - decay) updates (openpi's ``ema_decay``, LeRobot's diffusion policy) removes most of that
-noise at the cost of one extra copy of the floating-point parameters.
+~1/(1 - decay) updates (openpi's ``ema_decay``, LeRobot's diffusion policy) is the usual remedy, at
+the cost of one extra copy of the floating-point parameters. On the tiny simulation policy it did not
+help (21/120 averaged against 25/120 live, session 21), so it is off by default.
 
 The shadow copy has the parameters' own layout (DTensor shards under FSDP), so the update is a local
 ``lerp`` on every rank with no communication. The effective decay warms up as
