@@ -55,12 +55,20 @@ def main() -> None:
     executed = rt.infer
     count = [0]
 
-    def world_motion(chunk, side: str, R: np.ndarray) -> np.ndarray:
+    def plan(chunk) -> tuple[np.ndarray, np.ndarray]:
+        """(reference state (48,), absolute planned states (32, 48)) of a chunk."""
+        st = np.asarray(chunk.reference_state, np.float64)
+        return st, to_absolute(st, np.asarray(chunk.actions, np.float64))
+
+    def world_motion(st: np.ndarray, ab: np.ndarray, side: str, R: np.ndarray) -> np.ndarray:
         """(32, 3) cm: the planned wrist position minus the current one, in the world frame."""
         hs = HAND_SLICES[side]
-        st = np.asarray(chunk.reference_state, np.float64)
-        ab = to_absolute(st, np.asarray(chunk.actions, np.float64))
         return 100 * (ab[:, hs.wrist_pos] - st[hs.wrist_pos]) @ R  # T_c_w is world-to-camera: d_w = R^T d_c
+
+    def aperture(state: np.ndarray, side: str) -> float:
+        """Thumb-to-index fingertip distance (cm) of one hand in a 48-D state: a closing hand shrinks it."""
+        tips = state[HAND_SLICES[side].fingertips].reshape(5, 3)
+        return 100 * float(np.linalg.norm(tips[0] - tips[1]))
 
     def infer(req):
         chunk = executed(req)
@@ -72,13 +80,10 @@ def main() -> None:
             sides = [hand] if hand in ("left", "right") else ["left", "right"]
             R = np.asarray(sim.camera_calibration("head")[1])[:3, :3]
             target = sim.task.roles().get("target") if sim.task is not None else None
+            (st, ab), (st_free, ab_free) = plan(chunk), plan(free)
             for side in sides:
-                a, b = world_motion(chunk, side, R), world_motion(free, side, R)
-                hs = HAND_SLICES[side]
-                tips = lambda v: np.asarray(v, np.float64)[hs.fingertips].reshape(5, 3)  # noqa: E731
-                aperture = lambda v: 100 * float(np.linalg.norm(tips(v)[0] - tips(v)[1]))  # noqa: E731
-                plan12 = to_absolute(np.asarray(chunk.reference_state, np.float64), np.asarray(chunk.actions, np.float64))[11]
-                off = f" thumb-index {aperture(chunk.reference_state):4.1f} -> {aperture(plan12):4.1f} cm"
+                a, b = world_motion(st, ab, side, R), world_motion(st_free, ab_free, side, R)
+                off = f" thumb-index {aperture(st, side):4.1f} -> {aperture(ab[11], side):4.1f} cm"
                 if isinstance(target, str):  # where the palm is, from the target (world, cm)
                     o = 100 * (sim.world.palm(side) - sim.world.pos(target))
                     off += f" palm-target ({o[0]:+5.1f}, {o[1]:+5.1f}, {o[2]:+5.1f})"
