@@ -42,6 +42,8 @@ def collect(
                                                 "the clean command is recorded (services/teleop/perturb.py; in process only)")] = 0.0,
     max_time: Annotated[Optional[float], typer.Option(help="cut every attempt at this many simulated seconds (with "
                                                           "--keep-failures: the opening seconds of many scenes; in process only)")] = None,
+    approach: Annotated[str, typer.Option(help="the operator's way onto grasps and presses: hover (stop above, pause, "
+                                               "descend) or sweep (one continuous move; in process only)")] = "hover",
 ) -> None:
     """Scripted demonstrations through the whole path (operator -> arbiter -> controller -> simulator -> recorder)."""
     from rich.console import Console
@@ -53,6 +55,10 @@ def collect(
         raise typer.BadParameter("--perturb runs in process only (the bus services execute what the arbiter sends)")
     if max_time is not None and (bus or not max_time > 0):
         raise typer.BadParameter("--max-time must be > 0 s and runs in process only")
+    from services.teleop.scripted.expert import APPROACHES
+
+    if approach not in APPROACHES or (bus and approach != "hover"):
+        raise typer.BadParameter(f"--approach is one of {', '.join(APPROACHES)}; sweep runs in process only")
     from services.teleop.perturb import PerturbConfig
 
     try:
@@ -81,7 +87,7 @@ def collect(
 
             summary = run(names, episodes, seed0=seed, out_dir=out, record=out is not None,
                           image_size=(width, height), keep_failures=keep_failures, on_episode=on_episode, perturb=noise,
-                          max_time=max_time)
+                          max_time=max_time, approach=approach)
     table = Table(title=f"scripted demonstrations ({'bus, real time' if bus else 'in process'})")
     for col in ("task", "episodes", "success", "rate", "sim s / ep", "wall s / ep", "failures"):
         table.add_column(col)

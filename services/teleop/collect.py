@@ -52,6 +52,7 @@ def collect(
     stack: RobotStack | None = None,
     perturb: PerturbConfig | None = None,
     max_time: float | None = None,
+    approach: str = "hover",
 ) -> CollectSummary:
     """``episodes`` scripted attempts per task, seeds ``seed0 .. seed0+episodes-1``.
 
@@ -60,7 +61,9 @@ def collect(
     ``perturb`` disturbs the executed wrists and records the clean command (DART,
     :mod:`services.teleop.perturb`); the episodes' metadata carry its sigma. ``max_time`` cuts every
     attempt at that many simulated seconds (with ``keep_failures``: the opening seconds of many scenes;
-    the trainer masks the chunk steps past an episode's end, so their labels stay true).
+    the trainer masks the chunk steps past an episode's end, so their labels stay true). ``approach``
+    is the operator's way onto grasps and presses ("hover" or "sweep", see
+    :class:`services.teleop.scripted.expert.Style`); it is recorded in every episode's metadata.
     """
     import time
 
@@ -78,7 +81,7 @@ def collect(
     try:
         for task, seed in order:
             rec = EpisodeRecorder(keep_failures=keep_failures) if writer is not None else None
-            res = st.run_episode(task, seed, recorder=rec, perturb=perturb, max_time=max_time)
+            res = st.run_episode(task, seed, recorder=rec, perturb=perturb, max_time=max_time, approach=approach)
             if writer is not None and res.episode is not None:
                 writer.write(res.episode)
             res.episode = None  # do not keep the frames in memory

@@ -152,12 +152,15 @@ class RobotStack:
         on_tick: Callable[["RobotStack", Any], None] | None = None,
         stop_on_success: bool = True,
         perturb: PerturbConfig | None = None,
+        approach: str = "hover",
     ) -> EpisodeResult:
         """One task attempt. ``driver='teleop'``: the operator drives from the start; ``'policy'``:
         the arbiter's policy drives and the operator watches (intervening per ``plan``).
 
         ``perturb`` (DART, :mod:`services.teleop.perturb`): while the operator drives, the wrist
         targets sent to the controller carry a smooth random offset and the recorded command does not.
+        ``approach``: the scripted operator's way onto a grasp or a press when ``operator`` is None
+        (:class:`services.teleop.scripted.expert.Style`).
         """
         wall0 = time.perf_counter()
         self.reset(task, seed, instruction_level)
@@ -165,7 +168,7 @@ class RobotStack:
         noise = WristPerturbation(perturb, seed, task) if perturb is not None and perturb.sigma_m > 0 else None
         sim, ctrl, arb = self.sim, self.controller, self.arbiter
         if operator is None:
-            operator = ScriptedOperator(sim, seed, dt=CONTROL_DT, plan=plan)
+            operator = ScriptedOperator(sim, seed, dt=CONTROL_DT, plan=plan, approach=approach)
         arb.on_engage = operator.on_engage
         view = self.robot_view()
         mode = Mode.TELEOP if driver == "teleop" else Mode.POLICY
@@ -239,7 +242,9 @@ class RobotStack:
                                list(arb.intervention_steps), sim.instruction,
                                status={"arbiter": arb.status(), "controller": ctrl.status(), "progress": ts.progress,
                                        **({"perturbation_sigma_m": perturb.sigma_m, "perturbation_max_m": noise.max_norm}
-                                          if noise is not None else {})})
+                                          if noise is not None else {}),
+                                       **({"approach": operator.expert.style.approach}
+                                          if hasattr(operator, "expert") else {})})
         if recorder is not None:
             result.episode = recorder.end(self, result)
         arb.stop()

@@ -50,6 +50,19 @@ def test_collect_perturbed_openings_of_many_scenes(tmp_path):
 
 
 def test_collect_refuses_bad_perturbation_and_cut():
-    for args in (["--perturb", "-0.1"], ["--max-time", "0"], ["--perturb", "0.01", "--bus"]):
+    for args in (["--perturb", "-0.1"], ["--max-time", "0"], ["--perturb", "0.01", "--bus"], ["--approach", "dive"],
+                 ["--approach", "sweep", "--bus"]):
         r = CliRunner().invoke(app, ["collect", "--task", "press_button", "--episodes", "1", *args])
         assert r.exit_code != 0, args
+
+
+def test_collect_sweep_approach_is_recorded(tmp_path):
+    """``--approach sweep``: the operator comes down onto the press without stopping; the shards say so."""
+    from services.teleop.recorder import read_robot_shard
+
+    out = tmp_path / "s"
+    r = CliRunner().invoke(app, ["collect", "--task", "press_button", "--episodes", "1", "--out", str(out),
+                                 "--width", "48", "--height", "36", "--approach", "sweep"])
+    assert r.exit_code == 0, r.output
+    (e,) = [e for s in sorted(out.glob("*.tar")) for e in read_robot_shard(str(s))]
+    assert e.robot["success"] and e.robot["status"]["approach"] == "sweep"

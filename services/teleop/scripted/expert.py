@@ -53,6 +53,9 @@ def other(side: str) -> str:
     return "right" if side == "left" else "left"
 
 
+APPROACHES = ("hover", "sweep")
+
+
 @dataclass
 class Style:
     """One operator's manner for one episode."""
@@ -64,9 +67,17 @@ class Style:
     heading_jitter: float  #: std of the grasp heading for round objects (rad)
     tremor: float  #: std of the tracker tremor (m)
     close_time: tuple[float, float]  #: time to close the hand (s)
+    #: "hover": stop at the pre-grasp pose above the object, pause, then descend at half speed (the
+    #: default). "sweep": one continuous move that comes down onto the grasp from above without
+    #: stopping (:meth:`Expert.move_via`). Why: from the head camera the hover pose looks like the
+    #: grasp, and a policy trained on hover demonstrations closes the hand there (session 21,
+    #: benchmarks/README.md); in sweep demonstrations the hand is open and still only at the grasp.
+    approach: str = "hover"
 
     @classmethod
-    def sample(cls, rng: np.random.Generator) -> "Style":
+    def sample(cls, rng: np.random.Generator, approach: str = "hover") -> "Style":
+        if approach not in APPROACHES:
+            raise ValueError(f"unknown approach {approach!r} (one of {', '.join(APPROACHES)})")
         return cls(
             tempo=Tempo(speed=float(rng.uniform(0.28, 0.42)), turn_speed=float(rng.uniform(1.6, 2.4)),
                         min_duration=float(rng.uniform(0.3, 0.45))),
@@ -76,17 +87,19 @@ class Style:
             heading_jitter=float(rng.uniform(0.05, 0.15)),
             tremor=float(rng.uniform(0.0002, 0.0006)),
             close_time=(0.3, float(rng.uniform(0.4, 0.6))),
+            approach=approach,
         )
 
 
 class Expert:
     """One episode's expert over a :class:`services.simulator.core.Simulator` (read-only use)."""
 
-    def __init__(self, sim: Any, rng: np.random.Generator, dt: float = 0.01, style: Style | None = None) -> None:
+    def __init__(self, sim: Any, rng: np.random.Generator, dt: float = 0.01, style: Style | None = None,
+                 approach: str = "hover") -> None:
         self.sim = sim
         self.rng = rng
         self.dt = dt
-        self.style = style or Style.sample(rng)
+        self.style = style or Style.sample(rng, approach)
         self.info = sim.privileged()
         self.task = str(self.info["task"])
         self.wrist = {s: self.robot_wrist(s) for s in SIDES}  # desired robot wrist poses (world)
@@ -355,6 +368,42 @@ class Expert:
                 self.hand[side] = h0 + u * (np.asarray(hand) - h0)
             yield
         return True
+
+    def move_via(self, side: str, via: np.ndarray, goal: np.ndarray, *, scale: float = 1.0, slow_scale: float = 0.5,
+                 hand: np.ndarray | None = None) -> Script:
+        """One continuous move to ``goal`` that comes in through ``via`` without stopping there.
+
+        The position follows the cubic Bezier (start, via, via, goal): it heads for ``via`` and
+        arrives along ``via -> goal`` (straight down onto a top grasp), its horizontal offset gone
+        well before it is low. Orientation and hand shape reach ``via``'s by 75 % of the path. The
+        time is the two legs' (the second at ``slow_scale``), timed by one minimum-jerk profile, so
+        the hand is still only at ``goal``."""
+        start = self.wrist[side].copy()
+        h0 = self.hand[side].copy()
+        p0, p1, p3 = start[:3, 3], np.asarray(via)[:3, 3], np.asarray(goal)[:3, 3]
+        d = self.style.tempo.duration(start, via, scale) + self.style.tempo.duration(via, goal, slow_scale)
+        n = max(1, int(round(d / self.dt)))
+        for k in range(1, n + 1):
+            u = min_jerk(k / n)
+            r = min_jerk(min(1.0, u / 0.75))
+            T = interpolate_pose(start, goal, r)
+            a = 1.0 - u
+            T[:3, 3] = a ** 3 * p0 + 3.0 * u * a * a * p1 + 3.0 * u * u * a * p1 + u ** 3 * p3
+            self.wrist[side] = T
+            if hand is not None:
+                self.hand[side] = h0 + r * (np.asarray(hand) - h0)
+            yield
+
+    def approach(self, side: str, pre: np.ndarray, goal: np.ndarray, *, hand: np.ndarray | None = None,
+                 slow_scale: float = 0.5) -> Script:
+        """Come to ``goal`` through the pre-contact pose ``pre`` in this operator's manner
+        (:attr:`Style.approach`): stop there and pause, or sweep through it."""
+        if self.style.approach == "sweep":
+            yield from self.move_via(side, pre, goal, slow_scale=slow_scale, hand=hand)
+            return
+        yield from self.move(side, pre, hand=hand)
+        yield from self.hesitate()
+        yield from self.move(side, goal, scale=slow_scale)
 
     def move_by(self, side: str, dp: Iterable[float], **kw: Any) -> Script:
         goal = self.wrist[side].copy()

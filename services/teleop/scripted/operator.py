@@ -66,11 +66,11 @@ class ScriptedOperator:
 
     def __init__(self, sim: Any, seed: int, *, dt: float = 0.01, glove: GloveCalibration | None = None,
                  glove_hz: float = 80.0, style: Style | None = None, plan: InterventionPlan | None = None,
-                 retries: int = 2, retry_min_time: float = 6.0) -> None:
+                 retries: int = 2, retry_min_time: float = 6.0, approach: str = "hover") -> None:
         self.sim = sim
         self.dt = dt
         self.rng = np.random.default_rng([int(seed), 0x0BE7A7])
-        self.expert = Expert(sim, self.rng, dt, style)
+        self.expert = Expert(sim, self.rng, dt, style, approach=approach)
         self.T_c_w = np.asarray(sim.camera_calibration("head")[1], dtype=np.float64)
         self.glove = GloveMapper(glove)
         self.glove_period = 1.0 / glove_hz

@@ -175,9 +175,7 @@ def grasp(ex: Expert, side: str, name: str, *, lift: float = 0.1, attempts: int 
         G[:3, 3] += ex.aim_error()
         pre = G.copy()
         pre[2, 3] += ex.uniform(*ex.style.approach_height)
-        yield from ex.move(side, pre, hand=PREGRASP)
-        yield from ex.hesitate()
-        yield from ex.move(side, G, scale=0.5)
+        yield from ex.approach(side, pre, G, hand=PREGRASP)
         if feel:
             yield from ex.grip(side, hand)
         else:
@@ -539,9 +537,7 @@ def press_button(ex: Expert) -> Script:
     W = ex.most_reachable(side, cands)
     above = W.copy()
     above[2, 3] += 0.06
-    yield from ex.move(side, above, hand=POINT)
-    yield from ex.hesitate()
-    yield from ex.move(side, W, scale=0.4)
+    yield from ex.approach(side, above, W, hand=POINT, slow_scale=0.4)
     press = W.copy()
     press[2, 3] -= float(g["travel"]) + 0.004
     yield from ex.move(side, press, duration=0.4)
