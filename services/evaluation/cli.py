@@ -323,6 +323,8 @@ def dagger_round_command(
     width: Annotated[int, typer.Option(help="render width (the checkpoint's training resolution)")] = 160,
     height: Annotated[int, typer.Option(help="render height")] = 120,
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (default: the checkpoint's)")] = None,
+    approach: Annotated[str, typer.Option(help="the operator's way onto grasps and presses when correcting: hover or "
+                                               "sweep (use the demonstrations')")] = "hover",
 ) -> None:
     """One DAgger collection round: the policy drives, the scripted operator watches and takes over when
     the attempt stalls, corrects, and hands back; only the intervention segments are written.
@@ -351,8 +353,8 @@ def dagger_round_command(
 
     try:
         s = dagger_round(checkpoint, names, attempts, out, seed0=seed0, plan=plan, latency_steps=latency_steps,
-                         image_size=(width, height), noise_scale=noise_scale, on_attempt=said)
-    except EvalError as e:
+                         image_size=(width, height), noise_scale=noise_scale, on_attempt=said, approach=approach)
+    except (EvalError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     summary = {**asdict(s), "handover_success_rate": s.handover_success_rate, "plan": asdict(plan),

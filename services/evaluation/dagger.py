@@ -83,8 +83,12 @@ class DaggerSummary:
 def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_dir: Path | str, *, seed0: int = 20_000,
                  plan: Any | None = None, latency_steps: int = 4, image_size: tuple[int, int] = (160, 120),
                  min_segment: int = 8, on_attempt: Any | None = None,
-                 noise_scale: float | None = None, cameras: tuple[str, ...] | None = None) -> DaggerSummary:
-    """Run ``episodes`` policy attempts per task with a watching operator; write intervention segments."""
+                 noise_scale: float | None = None, cameras: tuple[str, ...] | None = None,
+                 approach: str = "hover") -> DaggerSummary:
+    """Run ``episodes`` policy attempts per task with a watching operator; write intervention segments.
+
+    ``approach``: how the operator comes onto grasps and presses when correcting ("hover" or
+    "sweep", :class:`services.teleop.scripted.expert.Style`); match the demonstrations'."""
     import torch
 
     from services.evaluation.evaluate import check_checkpoint, check_tasks
@@ -94,8 +98,12 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     from services.teleop.scripted.operator import InterventionPlan
     from services.teleop.stack import RobotStack
 
+    from services.teleop.scripted.expert import APPROACHES
+
     check_tasks(tasks)
     check_checkpoint(checkpoint, latency_steps)
+    if approach not in APPROACHES:
+        raise ValueError(f"unknown approach {approach!r} (one of {', '.join(APPROACHES)})")
     torch.set_num_threads(1)
     plan = plan or InterventionPlan(on_stall=True, stall_s=2.0, handback_after=None, max_interventions=1)
     runtime = PolicyRuntime(checkpoint, device="cpu", max_frame_age_s=1.0, noise_scale=noise_scale)
@@ -112,7 +120,7 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
             for seed in range(seed0, seed0 + episodes):
                 rec = EpisodeRecorder(cameras=cameras, depth=False, keep_failures=True)
                 driver.reset(seed=seed)
-                res = stack.run_episode(task, seed, driver="policy", plan=plan, recorder=rec)
+                res = stack.run_episode(task, seed, driver="policy", plan=plan, recorder=rec, approach=approach)
                 summary.attempts += 1
                 pt["attempts"] += 1
                 summary.successes += res.success

@@ -32,7 +32,9 @@ def test_round_writes_only_intervention_frames(tmp_path):
     cfg.flow.train_max_delay = 5
     ck = save_checkpoint(tmp_path / "ck", build_model(cfg, seed=0), default_transform(cfg))
     attempts = []
-    s = dagger_round(ck, ["pick_up_object"], 1, tmp_path / "dagger", seed0=20_000,
+    with pytest.raises(ValueError, match="unknown approach"):
+        dagger_round(ck, ["pick_up_object"], 1, tmp_path / "never", approach="dive")
+    s = dagger_round(ck, ["pick_up_object"], 1, tmp_path / "dagger", seed0=20_000, approach="sweep",
                      plan=InterventionPlan(on_stall=True, stall_s=1.5, max_interventions=1), on_attempt=attempts.append)
     assert s.attempts == 1 and s.interventions >= 1, "an untrained policy stalls, so the operator takes over"
     eps = list(read_shard(s.shards[0]))
@@ -45,6 +47,7 @@ def test_round_writes_only_intervention_frames(tmp_path):
 
     robot = read_robot_shard(s.shards[0], decode_rgb=True)
     assert robot[0].intervention.all(), "only operator-driven frames"
+    assert robot[0].robot["status"]["approach"] == "sweep", "the correcting operator's manner is recorded"
     assert robot[0].chest_rgb is not None and len(robot[0].chest_rgb) == len(eps[0]), \
         "the policy sees the chest camera, so its refinement data must carry it"
     assert robot[0].act_point is not None and len(robot[0].act_point) == len(eps[0]), \
