@@ -95,10 +95,9 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     from services.policy.runtime import PolicyRuntime
     from services.teleop.policy_drivers import RuntimePolicy
     from services.teleop.recorder import EpisodeRecorder, RobotShardWriter
+    from services.teleop.scripted.expert import APPROACHES
     from services.teleop.scripted.operator import InterventionPlan
     from services.teleop.stack import RobotStack
-
-    from services.teleop.scripted.expert import APPROACHES
 
     check_tasks(tasks)
     check_checkpoint(checkpoint, latency_steps)

@@ -29,8 +29,8 @@ def _reach(approach: str, task: str = "pick_up_object", seed: int = 5, ticks: in
 
 
 def _approach_phase(pos: np.ndarray, hand: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """Per-tick speeds from when the wrist leaves its start to when the hand starts closing, and the
-    wrist's height there (the grasp)."""
+    """Per-tick speeds from when the wrist leaves its start to when the hand starts closing, the
+    wrist's height there (the grasp), and the path in between."""
     moved = np.flatnonzero(np.linalg.norm(pos - pos[0], axis=1) > 0.01)[0]
     flex = hand[:, 1:].sum(axis=1)  # the fingers' flexion (joint 0 turns the thumb into opposition)
     closing = moved + int(np.flatnonzero(flex[moved:] > flex[moved] + 0.05)[0])

@@ -69,9 +69,9 @@ class Style:
     close_time: tuple[float, float]  #: time to close the hand (s)
     #: "hover": stop at the pre-grasp pose above the object, pause, then descend at half speed (the
     #: default). "sweep": one continuous move that comes down onto the grasp from above without
-    #: stopping (:meth:`Expert.move_via`). Why: from the head camera the hover pose looks like the
-    #: grasp, and a policy trained on hover demonstrations closes the hand there (session 21,
-    #: benchmarks/README.md); in sweep demonstrations the hand is open and still only at the grasp.
+    #: stopping (:meth:`Expert.move_via`), so the open hand is still only at the grasp. Built to test
+    #: whether policies closed the hand at the hover; they did not, and sweep data did not help
+    #: (benchmarks/README.md, session 22).
     approach: str = "hover"
 
     @classmethod
