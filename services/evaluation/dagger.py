@@ -95,14 +95,13 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     from services.policy.runtime import PolicyRuntime
     from services.teleop.policy_drivers import RuntimePolicy
     from services.teleop.recorder import EpisodeRecorder, RobotShardWriter
-    from services.teleop.scripted.expert import APPROACHES
+    from services.teleop.scripted.expert import check_approach
     from services.teleop.scripted.operator import InterventionPlan
     from services.teleop.stack import RobotStack
 
     check_tasks(tasks)
     check_checkpoint(checkpoint, latency_steps)
-    if approach not in APPROACHES:
-        raise ValueError(f"unknown approach {approach!r} (one of {', '.join(APPROACHES)})")
+    check_approach(approach)
     torch.set_num_threads(1)
     plan = plan or InterventionPlan(on_stall=True, stall_s=2.0, handback_after=None, max_interventions=1)
     runtime = PolicyRuntime(checkpoint, device="cpu", max_frame_age_s=1.0, noise_scale=noise_scale)

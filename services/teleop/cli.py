@@ -55,10 +55,14 @@ def collect(
         raise typer.BadParameter("--perturb runs in process only (the bus services execute what the arbiter sends)")
     if max_time is not None and (bus or not max_time > 0):
         raise typer.BadParameter("--max-time must be > 0 s and runs in process only")
-    from services.teleop.scripted.expert import APPROACHES
+    from services.teleop.scripted.expert import check_approach
 
-    if approach not in APPROACHES or (bus and approach != "hover"):
-        raise typer.BadParameter(f"--approach is one of {', '.join(APPROACHES)}; sweep runs in process only")
+    try:
+        check_approach(approach)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    if bus and approach != "hover":
+        raise typer.BadParameter("--approach sweep runs in process only")
     from services.teleop.perturb import PerturbConfig
 
     try:

@@ -56,6 +56,13 @@ def other(side: str) -> str:
 APPROACHES = ("hover", "sweep")
 
 
+def check_approach(approach: str) -> str:
+    """``approach`` if it is one of :data:`APPROACHES`, else ValueError with the choices."""
+    if approach not in APPROACHES:
+        raise ValueError(f"unknown approach {approach!r} (one of {', '.join(APPROACHES)})")
+    return approach
+
+
 @dataclass
 class Style:
     """One operator's manner for one episode."""
@@ -76,8 +83,7 @@ class Style:
 
     @classmethod
     def sample(cls, rng: np.random.Generator, approach: str = "hover") -> "Style":
-        if approach not in APPROACHES:
-            raise ValueError(f"unknown approach {approach!r} (one of {', '.join(APPROACHES)})")
+        check_approach(approach)
         return cls(
             tempo=Tempo(speed=float(rng.uniform(0.28, 0.42)), turn_speed=float(rng.uniform(1.6, 2.4)),
                         min_duration=float(rng.uniform(0.3, 0.45))),
@@ -387,8 +393,8 @@ class Expert:
             u = min_jerk(k / n)
             r = min_jerk(min(1.0, u / 0.75))
             T = interpolate_pose(start, goal, r)
-            a = 1.0 - u
-            T[:3, 3] = a ** 3 * p0 + 3.0 * u * a * a * p1 + 3.0 * u * u * a * p1 + u ** 3 * p3
+            a = 1.0 - u  # (start, via, via, goal): the two middle terms sum to 3ua * via
+            T[:3, 3] = a ** 3 * p0 + 3.0 * u * a * p1 + u ** 3 * p3
             self.wrist[side] = T
             if hand is not None:
                 self.hand[side] = h0 + r * (np.asarray(hand) - h0)
