@@ -7,6 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from services.policy.protocol import PREFIX_MODES
+
 
 def eval_command(
     checkpoint: Annotated[Path, typer.Option(help="checkpoint directory")],
@@ -21,7 +23,9 @@ def eval_command(
     width: Annotated[int, typer.Option(help="render width")] = 160,
     height: Annotated[int, typer.Option(help="render height")] = 120,
     prefix_mode: Annotated[str, typer.Option(help="rtc: chunks conditioned on the committed prefix (training-time RTC); "
-                                                  "naive: unconditioned chunks with the prefix pasted (the no-RTC baseline)")] = "rtc",
+                                                  "naive: unconditioned chunks with the prefix pasted (the no-RTC baseline); "
+                                                  "guided: unconditioned chunks guided toward the prefix and the previous plan "
+                                                  "(inference-time RTC), the prefix pasted")] = "rtc",
     condition_steps: Annotated[Optional[int], typer.Option(help="with --prefix-mode rtc: condition each chunk on at most the "
                                                                "first N committed steps and paste the rest (default: all)")] = None,
     keep_steps: Annotated[int, typer.Option(help="steps of each 32-step chunk the executor keeps: the committed prefix plus the "
@@ -55,8 +59,8 @@ def eval_command(
     from services.evaluation.report import markdown, trial_line, write
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
-    if prefix_mode not in ("rtc", "naive"):
-        typer.echo(f"error: --prefix-mode must be rtc or naive, got {prefix_mode!r}", err=True)
+    if prefix_mode not in PREFIX_MODES:
+        typer.echo(f"error: --prefix-mode must be one of {', '.join(PREFIX_MODES)}, got {prefix_mode!r}", err=True)
         raise typer.Exit(2)
     if condition_steps is not None and (condition_steps < 0 or prefix_mode != "rtc"):
         typer.echo("error: --condition-steps needs --prefix-mode rtc and N >= 0", err=True)

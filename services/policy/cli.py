@@ -147,6 +147,7 @@ def serve(
     device: Annotated[str, typer.Option(help="auto | cpu | cuda[:N]")] = "auto",
     num_steps: Annotated[Optional[int], typer.Option(help="Euler steps (default: the checkpoint's)")] = None,
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (0: deterministic chunks)")] = None,
+    prefix_mode: Annotated[str, typer.Option(help="rtc | naive | guided: how a chunk meets the committed prefix")] = "rtc",
     connect: Annotated[Optional[str], typer.Option(help="router endpoint")] = None,
     robot_id: Annotated[Optional[str], typer.Option(help="robot namespace")] = None,
 ) -> None:
@@ -158,6 +159,7 @@ def serve(
         argv += ["--num-steps", str(num_steps)]
     if noise_scale is not None:
         argv += ["--noise-scale", str(noise_scale)]
+    argv += ["--prefix-mode", prefix_mode]
     if connect:
         argv += ["--connect", connect]
     if robot_id:

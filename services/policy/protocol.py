@@ -21,6 +21,11 @@ import numpy as np
 
 from shared.layout import CHUNK_HORIZON, STATE_DIM
 
+#: how a chunk meets the committed prefix (:class:`services.policy.runtime.PolicyRuntime`): "rtc"
+#: conditions on it (training-time RTC), "naive" pastes it over an unconditioned chunk, "guided"
+#: guides an unconditioned chunk toward it and the previous plan (inference-time RTC)
+PREFIX_MODES = ("rtc", "naive", "guided")
+
 SERVICE_NAME = "policy"
 INFER_METHOD = "infer"
 RESET_METHOD = "reset"

@@ -31,8 +31,9 @@ import torch
 
 from services.policy.model import InputError, LoadedCheckpoint, load_checkpoint
 from services.policy.model.preprocess import resize_image, scale_intrinsics
-from services.policy.protocol import InferenceRequest, RequestError
-from shared.layout import STATE_DIM, to_relative
+from services.policy.protocol import PREFIX_MODES, InferenceRequest, RequestError
+from services.policy.model.flow import soft_mask_weights
+from shared.layout import STATE_DIM, WRIST_POS_DIMS, to_absolute, to_relative
 from shared.schemas import ActionChunk, StageTiming
 
 log = logging.getLogger("egosteer.policy")
@@ -151,7 +152,8 @@ def weights_digest(directory: str | Path) -> str | None:
     return h.hexdigest()
 
 
-PREFIX_MODES = ("rtc", "naive")
+#: "guided" drops the previous plan from the target when the committed prefix is this far from it (m)
+GUIDE_TOLERANCE_M = 0.02
 
 
 class PolicyRuntime:
@@ -184,8 +186,14 @@ class PolicyRuntime:
         self.condition_steps = condition_steps
         #: "rtc": the chunk is sampled conditioned on the committed prefix (training-time RTC);
         #: "naive": sampled unconditioned and the prefix pasted over its first steps (the no-RTC
-        #: baseline of the ablation: any delay is accepted, the seam shows up as boundary jerk)
+        #: baseline of the ablation: any delay is accepted, the seam shows up as boundary jerk);
+        #: "guided": sampled unconditioned but guided toward the committed prefix and the rest of this
+        #: runtime's previous plan with decaying weights (inference-time RTC, Black et al. 2025), the
+        #: prefix then pasted. Why: conditioned, the chunk continues its own earlier plan (the button
+        #: hand stalls); naive, the chunks lose their commitment from one to the next (the box, the lid)
         self.prefix_mode = prefix_mode
+        #: (start step, absolute camera-frame plan (h, 48), instruction) of the last chunk, for "guided"
+        self._plan: tuple[int, np.ndarray, str] | None = None
         self.device, self.dtype = _pick_device(device, dtype)
         if isinstance(checkpoint, LoadedCheckpoint):
             ck = checkpoint
@@ -291,6 +299,7 @@ class PolicyRuntime:
                 self.frames[c] = FrameHistory(self.frames[c].keep_s, self.frames[c].period_s)
             self.states = StateHistory(self.states.keep_steps)
             self.instruction = None
+            self._plan = None
 
     def check_request(self, req: InferenceRequest) -> None:
         """The cheap checks a server runs in its callback before queueing a request."""
@@ -361,6 +370,7 @@ class PolicyRuntime:
         k = req.delay if self.condition_steps is None else min(req.delay, self.condition_steps)
         conditioned = bool(k) and self.prefix_mode == "rtc"
         prefix = torch.from_numpy(self.transform.normalize_prefix(req.prefix[:k], state_t))[None] if conditioned else None
+        guide = self._guide(req, state_t, sample["instruction"]) if self.prefix_mode == "guided" else None
         t1 = time.perf_counter()
         with self._infer_lock:
             try:
@@ -368,6 +378,7 @@ class PolicyRuntime:
                     batch, prefix=prefix, delay=k if conditioned else 0, num_steps=self.num_steps,
                     generator=self._gen, noise_scale=self.noise_scale,
                     point=None if req.point is None else torch.tensor([req.point], dtype=torch.float32),
+                    guide=guide,
                 )
             except Exception as e:
                 self.rejects["inference_error"] += 1
@@ -384,6 +395,8 @@ class PolicyRuntime:
         if not np.all(np.isfinite(rel)):
             self.rejects["inference_error"] += 1
             raise RequestError("inference_error", "non-finite actions")
+        if self.prefix_mode == "guided":
+            self._plan = (req.step, to_absolute(state_t, rel), sample["instruction"])
         t2 = time.perf_counter()
         timing = {
             "preprocess_ms": (t1 - t0) * 1e3,
@@ -411,6 +424,34 @@ class PolicyRuntime:
             timing=StageTiming(**timing),
             point=tuple(float(x) for x in out.point[0].tolist()) if out.point is not None else None,
         )
+
+    def _guide(self, req: InferenceRequest, state_t: np.ndarray, instruction: str
+               ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(normalised target (1, h, 48), weights (h,)) for a guided chunk: the committed prefix, then
+        the previous plan where it still covers this chunk's steps and agrees with that prefix (same
+        instruction, step ahead of it, prefix positions within ``GUIDE_TOLERANCE_M``). None: nothing
+        to guide toward (no prefix and no usable plan)."""
+        h = self.config.inputs.chunk_horizon
+        d = req.delay
+        target = np.repeat(np.asarray(state_t, np.float64)[None], h, axis=0)
+        if d:
+            target[:d] = req.prefix
+        overlap = d
+        if self._plan is not None:
+            step0, plan, text = self._plan
+            off = req.step - step0
+            if text == instruction and 0 <= off and off + d < h:
+                n = h - off  # rows of the old plan at this chunk's steps 0..n-1
+                pos = WRIST_POS_DIMS
+                agrees = not d or float(np.abs(plan[off:off + d][:, pos] - req.prefix[:, pos]).max()) <= GUIDE_TOLERANCE_M
+                if agrees:
+                    target[d:n] = plan[off + d:off + n]
+                    overlap = n
+        if overlap == 0:
+            return None
+        norm = self.transform.normalize_prefix(target, state_t)
+        w = soft_mask_weights(h, d, overlap)
+        return torch.from_numpy(norm)[None], w
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:

@@ -44,6 +44,7 @@ class PolicyService(Service):
         max_frame_age_s: float = 0.5,
         cpu_threads: int = 1,
         noise_scale: float | None = None,
+        prefix_mode: str = "rtc",
         **options: Any,
     ) -> None:
         super().__init__(node, **options)
@@ -67,6 +68,7 @@ class PolicyService(Service):
             num_steps=num_steps,
             max_frame_age_s=float(max_frame_age_s),
             noise_scale=None if noise_scale is None else float(noise_scale),
+            prefix_mode=prefix_mode,
         )
         self._cv = threading.Condition()
         self._pending: InferenceRequest | None = None
@@ -185,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     from shared.bus.config import BusConfig
     from shared.service import run_service, setup_logging
 
+    from services.policy.protocol import PREFIX_MODES
+
     ap = argparse.ArgumentParser(description="EgoSteer policy server")
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--device", default="auto")
@@ -194,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cpu-threads", type=int, default=1)
     ap.add_argument("--noise-scale", type=float, default=None,
                     help="initial-noise scale in [0, 1] (0: deterministic chunks; default: the checkpoint's)")
+    ap.add_argument("--prefix-mode", default="rtc", choices=PREFIX_MODES,
+                    help="rtc: condition on the committed prefix (training-time RTC); naive: paste it over an "
+                         "unconditioned chunk; guided: guide an unconditioned chunk toward it and the last plan")
     ap.add_argument("--connect", default=None)
     ap.add_argument("--robot-id", default=None)
     a = ap.parse_args(argv)
@@ -214,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_service(
         PolicyService, cfg, checkpoint=a.checkpoint, device=a.device, dtype=a.dtype,
         num_steps=a.num_steps, max_frame_age_s=a.max_frame_age_s, cpu_threads=a.cpu_threads,
-        noise_scale=a.noise_scale,
+        noise_scale=a.noise_scale, prefix_mode=a.prefix_mode,
     )
 
 

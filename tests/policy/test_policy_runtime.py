@@ -258,3 +258,38 @@ def test_condition_steps_conditions_on_the_first_committed_steps_and_pastes_the_
     assert two.status()["condition_steps"] == 2 and full.status()["condition_steps"] is None
     with pytest.raises(ValueError, match="condition_steps"):
         PolicyRuntime(ckpt_dir, device="cpu", condition_steps=-1)
+
+
+def test_guided_mode_follows_the_previous_plan_after_the_committed_prefix(ckpt_dir):
+    """prefix_mode="guided" (inference-time RTC): with no earlier plan the chunk is the naive one; the
+    next chunk starts with the committed prefix exactly and stays nearer the earlier plan over the
+    overlap than the naive chunk does; a prefix that left that plan, or a reset, drops it."""
+    def runtime(mode):
+        clock = FakeClock()
+        r = PolicyRuntime(ckpt_dir, robot_id="sim0", device="cpu", clock=clock, num_steps=3, noise_scale=0.0,
+                          prefix_mode=mode)
+        r.fake_clock = clock
+        feed(r)
+        r.set_instruction("pick up the cup")
+        return r
+
+    guided, naive = runtime("guided"), runtime("naive")
+    first = guided.infer(request(step=120))
+    np.testing.assert_allclose(first.actions, naive.infer(request(step=120)).actions, atol=1e-6)
+    plan = to_absolute(first.reference_state.astype(np.float64), first.actions.astype(np.float64))
+    req = dataclasses.replace(request(step=128, delay=4), prefix=plan[8:12])
+    g, n = guided.infer(req), naive.infer(req)
+    np.testing.assert_allclose(g.actions[:4], g.prefix, atol=1e-6)  # the committed steps, pasted
+    ref = to_relative(g.reference_state.astype(np.float64), plan[12:20])  # the old plan at steps 4..11
+    err_g, err_n = np.abs(g.actions[4:12] - ref).mean(), np.abs(n.actions[4:12] - ref).mean()
+    assert err_g < 0.7 * err_n, (err_g, err_n)
+    assert guided.status()["prefix_mode"] == "guided"
+
+    moved = dataclasses.replace(req, step=136, prefix=plan[16:20] + 0.05 * ~ROTATION_MASK)  # 5 cm off the plan
+    fresh = runtime("guided")
+    np.testing.assert_allclose(guided.infer(moved).actions, fresh.infer(moved).actions, atol=1e-5)
+    guided.reset()
+    feed(guided)
+    guided.set_instruction("pick up the cup")
+    np.testing.assert_allclose(guided.infer(request(step=200)).actions, naive.infer(request(step=200)).actions,
+                               atol=1e-6)

@@ -144,3 +144,71 @@ def euler_sample(
         v = velocity_fn(x, eta)
         x = torch.where(pre[..., None], x, x + dt * v.to(x.dtype))
     return x
+
+
+def soft_mask_weights(horizon: int, delay: int, overlap: int) -> torch.Tensor:
+    """(horizon,) guidance weights of inference-time RTC (Black et al. 2025, "Real-Time Execution of
+    Action Chunking Flow Policies", eq. 5): 1 on the ``delay`` committed steps, then an exponential
+    decay over the rest of the ``overlap`` steps the previous plan still covers, 0 after it.
+
+    Why: the committed steps must match exactly, the steps after them should stay near the earlier
+    plan (commitment across chunks), and the tail is left to the current observation."""
+    if not 0 <= delay <= overlap <= horizon:
+        raise ValueError(f"need 0 <= delay ({delay}) <= overlap ({overlap}) <= horizon ({horizon})")
+    w = torch.zeros(horizon)
+    w[:delay] = 1.0
+    span = overlap - delay
+    if span > 0:
+        i = torch.arange(delay, overlap, dtype=torch.float32)
+        c = (overlap - i) / (span + 1)
+        w[delay:overlap] = c * (torch.exp(c) - 1.0) / (torch.e - 1.0)
+    return w
+
+
+def guided_euler_sample(
+    velocity_fn: VelocityFn,
+    noise: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor,
+    num_steps: int,
+    max_guidance: float = 5.0,
+) -> torch.Tensor:
+    """Euler-integrate the *unconditioned* flow (every token at the same time) from eta = 0 to 1,
+    guided toward ``target`` (B, h, A) where ``weights`` (h,) or (B, h) are non-zero.
+
+    Inference-time RTC by guided inpainting (Black et al. 2025, algorithm 1): at each step the clean
+    chunk is predicted as ``x + (1 - eta) v``; the weighted error to the target is pulled back through
+    that prediction (one vector-Jacobian product of the expert) and added to the velocity with the
+    gain ``min(beta, (1 - eta) / (eta r^2))``, ``r^2 = (1 - eta)^2 / (eta^2 + (1 - eta)^2)``, and at
+    most ``1 / dt`` so that with few steps one step does not overshoot the target; the pulled-back
+    error is capped at the error's own norm. The caller pastes
+    the committed steps exactly afterwards (guidance only gets them close).
+    """
+    if num_steps < 1:
+        raise ValueError("num_steps must be >= 1")
+    B, h, _ = noise.shape
+    if target.shape != noise.shape:
+        raise ValueError(f"guidance target {tuple(target.shape)} != chunk {tuple(noise.shape)}")
+    w = weights.to(noise.device, noise.dtype)
+    w = (w[None].expand(B, h) if w.ndim == 1 else w)[..., None]
+    x = noise.clone()
+    dt = 1.0 / num_steps
+    for k in range(num_steps):
+        tau = k * dt
+        eta = torch.full((B, h), tau, dtype=x.dtype, device=x.device)
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            v = velocity_fn(xg, eta).to(x.dtype)
+            clean = xg + (1.0 - tau) * v
+            err = w * (target.to(x.dtype) - clean)
+            (g,) = torch.autograd.grad(clean, xg, grad_outputs=err)
+        # no longer than the error itself (per sample): where the expert's Jacobian is large the raw
+        # pull-back overshoots; for a Jacobian near the identity (a trained flow) it is unchanged
+        gn, en = g.flatten(1).norm(dim=1), err.flatten(1).norm(dim=1)
+        g = g * (en / gn.clamp_min(1e-12)).clamp(max=1.0)[:, None, None]
+        gain = min(max_guidance, 1.0 / dt)  # dt * gain <= 1: a step never overshoots the target
+        if tau > 0.0:
+            r2 = (1.0 - tau) ** 2 / (tau ** 2 + (1.0 - tau) ** 2)
+            gain = min(gain, (1.0 - tau) / (tau * r2))
+        x = x + dt * (v.detach() + gain * g)
+    return x.detach()

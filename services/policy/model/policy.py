@@ -41,8 +41,8 @@ from torch import nn
 from services.policy.model.action_expert import ActionExpert
 from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
 from services.policy.model.config import EgoSteerConfig, get_config
-from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, rtc_noisy_inputs, sample_delay, sample_eta,
-                                        slow_prefix)
+from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, guided_euler_sample, rtc_noisy_inputs,
+                                        sample_delay, sample_eta, slow_prefix)
 from services.policy.model.reach import backproject, reach_features
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
 
@@ -357,6 +357,8 @@ class EgoSteerPolicy(nn.Module):
         generator: torch.Generator | None = None,
         noise_scale: float | None = None,
         point: torch.Tensor | None = None,
+        guide: tuple[torch.Tensor, torch.Tensor] | None = None,
+        max_guidance: float = 5.0,
     ) -> SampleOutput:
         """Euler-integrate a chunk conditioned on a committed prefix of ``delay`` normalised actions.
 
@@ -364,7 +366,9 @@ class EgoSteerPolicy(nn.Module):
         run here. ``delay`` beyond the trained maximum is refused (the model never saw it).
         ``noise_scale`` (default: the config's ``inference_noise_scale``) scales a drawn ``noise``;
         an explicit ``noise`` is used as given. ``point`` (B, 2) replaces the act point the pointer
-        would choose (``act_point`` checkpoints only).
+        would choose (``act_point`` checkpoints only). ``guide`` = (target (B, h, A) normalised
+        actions, weights (h,)) samples the unconditioned chunk guided toward the earlier plan instead
+        (inference-time RTC, :func:`~services.policy.model.flow.guided_euler_sample`; ``delay`` must be 0).
         """
         fcfg, h, A = self.config.flow, self.config.inputs.chunk_horizon, self.config.inputs.action_dim
         max_d = max(fcfg.train_max_delay, 0)
@@ -400,7 +404,13 @@ class EgoSteerPolicy(nn.Module):
         def velocity(x: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
             return self.action_expert(x.to(dtype), eta.to(dtype), kv, point, reach, pos_scale).float()
 
-        out = euler_sample(velocity, noise, prefix, delay, steps)
+        if guide is not None:
+            if delay:
+                raise ValueError("guided sampling is unconditioned: pass delay 0 and the prefix in the guide target")
+            out = guided_euler_sample(velocity, noise, guide[0].to(dev, torch.float32), guide[1].to(dev),
+                                      steps, max_guidance)
+        else:
+            out = euler_sample(velocity, noise, prefix, delay, steps)
         _sync(dev)
         t2 = time.perf_counter()
         return SampleOutput(actions=out, delay=delay, timing_s={"backbone": t1 - t0, "denoise": t2 - t1}, point=point)
