@@ -39,6 +39,10 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--prefix-mode", default="rtc", help="rtc | naive | guided (the executed chunk's)")
+    ap.add_argument("--reach", action="store_true",
+                    help="also print the act point, its predicted depth and reach against the simulator's, and "
+                         "the expert's reach fraction lam per chunk step (act_point.reach checkpoints)")
     args = ap.parse_args()
 
     import torch
@@ -48,9 +52,10 @@ def main() -> None:
     from shared.layout import HAND_SLICES, to_absolute
 
     torch.set_num_threads(args.threads)
-    rt = PolicyRuntime(args.checkpoint, device="cpu", max_frame_age_s=1.0, noise_scale=args.noise_scale)
+    rt = PolicyRuntime(args.checkpoint, device="cpu", max_frame_age_s=1.0, noise_scale=args.noise_scale,
+                       prefix_mode=args.prefix_mode)
     cfg = EvalConfig(tasks=[args.task], trials=1, seed0=args.seed, image_size=(args.width, args.height),
-                     noise_scale=args.noise_scale)
+                     noise_scale=args.noise_scale, prefix_mode=args.prefix_mode)
     ev = Evaluator(args.checkpoint, cfg, runtime=rt)
     executed = rt.infer
     count = [0]
@@ -74,7 +79,9 @@ def main() -> None:
         chunk = executed(req)
         count[0] += 1
         if req.delay and count[0] % args.every == 0:
+            saved = rt._plan  # the probe must not become the plan a guided chunk follows next
             free = executed(dataclasses.replace(req, delay=0, prefix=np.zeros((0, req.prefix.shape[1]))))
+            rt._plan = saved
             sim = ev.stack.sim
             hand = sim.privileged().get("hand")
             sides = [hand] if hand in ("left", "right") else ["left", "right"]
@@ -93,9 +100,77 @@ def main() -> None:
                       flush=True)
         return chunk
 
-    rt.infer = infer
+    seen: dict[str, object] = {}
+    if args.reach:
+        install_reach_taps(rt.model, seen)
+
+    def reach_line(sim, side: str) -> str:
+        """Predicted against true act point, depth and reach length; lam at the printed chunk steps."""
+        from services.evaluation.evaluate import true_point
+
+        if "uv" not in seen:
+            return ""
+        uv, z = seen["uv"][0], float(seen["depth"][0])
+        K, T = sim.camera_calibration("head")
+        p_w, tp = sim.act_point(), true_point(sim)
+        line = f"    point ({uv[0]:.3f}, {uv[1]:.3f}) depth {100 * z:5.1f} cm"
+        if p_w is not None:
+            p_c = np.asarray(T)[:3, :3] @ np.asarray(p_w) + np.asarray(T)[:3, 3]
+            line += f" | true ({tp[0]:.3f}, {tp[1]:.3f}) depth {100 * p_c[2]:5.1f} cm" if tp else f" | true depth {100 * p_c[2]:5.1f} cm"
+        i = 0 if side == "left" else 1
+        r = seen["reach_m"][0, i]
+        line += f" | reach {100 * np.linalg.norm(r):5.1f} cm"
+        if "lam" in seen:
+            lam = seen["lam"][0, :, i]
+            line += " lam [" + " ".join(f"{lam[j]:+.2f}" for j in STEPS) + "]"
+        return line
+
+    def infer_reach(req):
+        chunk = infer(req)
+        if args.reach and req.delay and count[0] % args.every == 0:
+            sim = ev.stack.sim
+            hand = sim.privileged().get("hand")
+            for side in ([hand] if hand in ("left", "right") else ["left", "right"]):
+                print(reach_line(sim, side), flush=True)
+        return chunk
+
+    rt.infer = infer_reach
     tr = ev.trial(args.task, args.seed)
     print(f"{args.task} seed {args.seed}: {tr.reason}, closest reach {100 * tr.extra.get('closest_approach_m', float('nan')):.1f} cm")
+
+
+def install_reach_taps(model, seen: dict) -> None:
+    """Record, on every policy pass, the act point and depth the reach used (``reach_of``) and the
+    expert's reach fraction averaged over the denoising steps (a forward hook on its head): lam = 1
+    there means the chunk's step carries the whole reach vector. The taps see
+    every inference: the unconditioned probe's too, so the values printed are the last pass's."""
+    import torch
+
+    from services.policy.model.reach import reach_metres
+
+    ap = model.config.act_point
+    if not (ap.enabled and ap.reach):
+        raise SystemExit("--reach needs an act_point.reach checkpoint")
+    original = model.reach_of
+
+    def reach_of(uv, log_depth, batch, xyz=None):
+        feats = original(uv, log_depth, batch, xyz)
+        cell = model.point_cell(uv)[:, None]
+        seen["uv"] = uv.detach().float().cpu().numpy()
+        seen["depth"] = log_depth.detach().gather(1, cell).squeeze(1).exp().cpu().numpy()
+        seen["reach_m"] = reach_metres(feats, ap.reach_scale_m).detach().float().cpu().numpy()
+        seen["lam_steps"] = []
+        return feats
+
+    model.reach_of = reach_of
+    head = model.action_expert.reach_fraction
+    if head is not None:
+        def hook(_m, _inp, out: torch.Tensor) -> None:
+            # (B, h, 2) per Euler step; the chunk moves by their mean (dt = 1 / steps each)
+            seen.setdefault("lam_steps", []).append(out.detach().float().cpu().numpy())
+            seen["lam"] = np.mean(seen["lam_steps"], axis=0)
+
+        head.register_forward_hook(hook)
 
 
 if __name__ == "__main__":
