@@ -178,7 +178,34 @@ SIM_RECIPE_V2: dict[str, Any] = {
     "serve_noise_scale": 0.0,
 }
 
-SIM_RECIPE = SIM_RECIPE_V2  # the committed weights; SIM_RECIPE_V1 rebuilds the first ones
+_ACT_POINT = {"enabled": True, "reach": True, "reach_direction": True, "reach_fraction": True, "reach_site": "fingertips"}
+_ACT_POINT_STAGE_SET = {"optim.lr": _LR(2e-4), "optim.warmup_steps": 100, "optim.backbone_warmup_steps": 100,
+                        "data.norm_stats": "checkpoint", "parallel.cpu_threads": 2,
+                        "model.overrides.backbone.point_head_dim": 64, "model.overrides.act_point": _ACT_POINT}
+
+#: The weights the stack serves now (2026-12-21, benchmarks/README.md "Session 23"): V2 plus two
+#: stages on the stage's own 60 clean and 40 disturbed (DART, 1.5 cm) demonstrations per task.
+#: ``act_point``: the pointer, its depth head and the reach (services/policy/README.md) trained onto
+#: V2's weights, 3000 steps. ``history``: 2000 more steps with the two history frames 0.1 s apart
+#: instead of 1 s (``inputs.history_fps`` 10). Why: with a 1 s history the hand closed on the
+#: demonstrations' schedule, above the ball; with 0.1 s it descends (chunk_probe) and the 120 trials
+#: went 26 -> 30/120. By hand in that session: ``egosteer train dagger -c posttrain-tiny-sim.yaml
+#: --checkpoint PREV --shards CLEAN --shards DART --steps N --set ...`` (runs/s23/train.sh), 32.7 + 36.1 min.
+SIM_RECIPE_V3: dict[str, Any] = {
+    **SIM_RECIPE_V2,
+    "name": "egosteer-tiny-sim v3",
+    "stages": [
+        *SIM_RECIPE_V2["stages"],
+        {"name": "act_point", "recipe": "dagger", "config": _SIM_YAML,
+         "demos": [{"episodes": 60, "seed0": 0}, {"episodes": 40, "seed0": 1000, "perturb": 0.015}],
+         "set": {"optim.steps": 3000, **_ACT_POINT_STAGE_SET}},
+        {"name": "history", "recipe": "dagger", "config": _SIM_YAML,
+         "demos": [{"episodes": 60, "seed0": 0}, {"episodes": 40, "seed0": 1000, "perturb": 0.015}],
+         "set": {"optim.steps": 2000, **_ACT_POINT_STAGE_SET, "model.overrides.inputs.history_fps": 10.0}},
+    ],
+}
+
+SIM_RECIPE = SIM_RECIPE_V3  # the committed weights; V1 and V2 rebuild the earlier ones
 
 
 def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, recipe: dict[str, Any] | None = None,
@@ -212,7 +239,27 @@ def build_sim_checkpoint(out: Path | str, work_dir: Path | str | None = None, re
     checkpoint: Path | None = None
     log: list[dict[str, Any]] = []
     for k, st in enumerate(r["stages"], 1):
-        datasets = [{"name": "robot", "shards": list(shards), "weight": 1}]
+        stage_shards = list(shards)
+        if st.get("demos"):  # the stage's own demonstrations (e.g. clean + disturbed), collected once
+            from services.teleop.collect import collect
+            from services.teleop.perturb import PerturbConfig
+
+            stage_shards = []
+            for spec in st["demos"]:
+                tag = f"demos_s{int(spec.get('seed0', 0))}_n{int(spec['episodes'])}_p{float(spec.get('perturb', 0.0)):g}"
+                d = work / tag  # one set per spec: stages asking for the same demonstrations share them
+                found = sorted(glob.glob(str(d / "*.tar")))
+                if not found:
+                    sigma = float(spec.get("perturb", 0.0))
+                    say(f"[recipe] stage {st['name']}: collecting {spec['episodes']} demonstrations per task from seed "
+                        f"{spec.get('seed0', 0)}" + (f", disturbed at {sigma} m" if sigma else ""))
+                    res = collect(r["tasks"], int(spec["episodes"]), seed0=int(spec.get("seed0", 0)), out_dir=d,
+                                  image_size=tuple(r["image_size"]), perturb=PerturbConfig(sigma_m=sigma) if sigma else None)
+                    found = list(res.shards)
+                    say(f"[recipe]     {json.dumps(res.by_task())}")
+                stage_shards += found
+            log.append({"stage": st["name"], "demo_shards": [str(Path(x).relative_to(work)) for x in stage_shards]})
+        datasets = [{"name": "robot", "shards": stage_shards, "weight": 1}]
         dr = st.get("dagger_round")
         if dr:
             from services.evaluation.dagger import dagger_round

@@ -14,7 +14,8 @@
 # The first two stages of the stack's checkpoint (SIM_RECIPE_V2, models/README.md): on 597 demonstrations
 # of 6 tasks, 6000 steps (2026-12-16), then 7000 more on a fresh cosine from 2e-4 (2026-12-17; 22/120 on
 # the 6 tasks x 20 trials), then a DAgger round and 3000 refinement steps with this file and
-# `egosteer train dagger` (25/120); benchmarks/README.md, "Session 6" to "Session 8".
+# `egosteer train dagger` (25/120); benchmarks/README.md, "Session 6" to "Session 8". SIM_RECIPE_V3 adds two
+# more stages with this file (the act point, then a 0.1 s history: 30/120; "Session 23").
 recipe: posttrain
 run_dir: runs/posttrain-tiny-sim
 seed: 0
