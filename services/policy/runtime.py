@@ -31,8 +31,8 @@ import torch
 
 from services.policy.model import InputError, LoadedCheckpoint, load_checkpoint
 from services.policy.model.preprocess import resize_image, scale_intrinsics
-from services.policy.protocol import PREFIX_MODES, InferenceRequest, RequestError
 from services.policy.model.flow import soft_mask_weights
+from services.policy.protocol import PREFIX_MODES, InferenceRequest, RequestError
 from shared.layout import STATE_DIM, WRIST_POS_DIMS, to_absolute, to_relative
 from shared.schemas import ActionChunk, StageTiming
 
@@ -442,8 +442,8 @@ class PolicyRuntime:
             off = req.step - step0
             if text == instruction and 0 <= off and off + d < h:
                 n = h - off  # rows of the old plan at this chunk's steps 0..n-1
-                pos = WRIST_POS_DIMS
-                agrees = not d or float(np.abs(plan[off:off + d][:, pos] - req.prefix[:, pos]).max()) <= GUIDE_TOLERANCE_M
+                gap = np.abs(plan[off:off + d][:, WRIST_POS_DIMS] - req.prefix[:, WRIST_POS_DIMS]) if d else np.zeros(1)
+                agrees = float(gap.max()) <= GUIDE_TOLERANCE_M
                 if agrees:
                     target[d:n] = plan[off + d:off + n]
                     overlap = n
