@@ -59,6 +59,7 @@ def main() -> None:
     ev = Evaluator(args.checkpoint, cfg, runtime=rt)
     executed = rt.infer
     count = [0]
+    seen: dict[str, object] = {}  # the reach taps of the executed chunk (--reach)
 
     def plan(chunk) -> tuple[np.ndarray, np.ndarray]:
         """(reference state (48,), absolute planned states (32, 48)) of a chunk."""
@@ -79,8 +80,10 @@ def main() -> None:
         chunk = executed(req)
         count[0] += 1
         if req.delay and count[0] % args.every == 0:
-            saved = rt._plan  # the probe must not become the plan a guided chunk follows next
+            taps, saved = dict(seen), rt._plan  # the executed chunk's taps; the probe must not become the plan
             free = executed(dataclasses.replace(req, delay=0, prefix=np.zeros((0, req.prefix.shape[1]))))
+            seen.clear()
+            seen.update(taps)
             rt._plan = saved
             sim = ev.stack.sim
             hand = sim.privileged().get("hand")
@@ -100,23 +103,21 @@ def main() -> None:
                       flush=True)
         return chunk
 
-    seen: dict[str, object] = {}
     if args.reach:
         install_reach_taps(rt.model, seen)
 
     def reach_line(sim, side: str) -> str:
         """Predicted against true act point, depth and reach length; lam at the printed chunk steps."""
-        from services.evaluation.evaluate import true_point
+        from services.evaluation.evaluate import true_point, true_point_camera
 
         if "uv" not in seen:
             return ""
         uv, z = seen["uv"][0], float(seen["depth"][0])
-        K, T = sim.camera_calibration("head")
-        p_w, tp = sim.act_point(), true_point(sim)
+        p_c, tp = true_point_camera(sim), true_point(sim)
         line = f"    point ({uv[0]:.3f}, {uv[1]:.3f}) depth {100 * z:5.1f} cm"
-        if p_w is not None:
-            p_c = np.asarray(T)[:3, :3] @ np.asarray(p_w) + np.asarray(T)[:3, 3]
-            line += f" | true ({tp[0]:.3f}, {tp[1]:.3f}) depth {100 * p_c[2]:5.1f} cm" if tp else f" | true depth {100 * p_c[2]:5.1f} cm"
+        if p_c is not None:
+            where = f"({tp[0]:.3f}, {tp[1]:.3f}) " if tp else ""
+            line += f" | true {where}depth {100 * p_c[2]:5.1f} cm"
         i = 0 if side == "left" else 1
         r = seen["reach_m"][0, i]
         line += f" | reach {100 * np.linalg.norm(r):5.1f} cm"
@@ -142,8 +143,8 @@ def main() -> None:
 def install_reach_taps(model, seen: dict) -> None:
     """Record, on every policy pass, the act point and depth the reach used (``reach_of``) and the
     expert's reach fraction averaged over the denoising steps (a forward hook on its head): lam = 1
-    there means the chunk's step carries the whole reach vector. The taps see
-    every inference: the unconditioned probe's too, so the values printed are the last pass's."""
+    there means the chunk's step carries the whole reach vector. The taps see every inference; the
+    probe keeps the executed chunk's and discards the unconditioned one's."""
     import torch
 
     from services.policy.model.reach import reach_metres

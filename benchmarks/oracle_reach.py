@@ -43,7 +43,7 @@ def main() -> None:
 
     import torch
 
-    from services.evaluation.evaluate import EvalConfig, Evaluator
+    from services.evaluation.evaluate import EvalConfig, Evaluator, true_point, true_point_camera
     from services.policy.runtime import PolicyRuntime
 
     torch.set_num_threads(1)
@@ -59,26 +59,12 @@ def main() -> None:
     depth_err: list[float] = []
     original = model.reach_of
 
-    def true_cam_point() -> np.ndarray | None:
-        sim = ev.stack.sim
-        p = sim.act_point()
-        if p is None:
-            return None
-        T = np.asarray(sim.camera_calibration("head")[1])
-        return T[:3, :3] @ np.asarray(p, np.float64) + T[:3, 3]
-
     def reach_of(uv, log_depth, batch, xyz=None):
-        p_c = true_cam_point()
-        if p_c is not None:  # the policy's own depth at the true point's cell, against the truth
-            from services.policy.model.preprocess import act_point_uv
-
-            sim = ev.stack.sim
-            K, T = sim.camera_calibration("head")
-            tuv, ok = act_point_uv(sim.act_point(), T, K, (args.height, args.width))
-            if ok:
-                cell = model.point_cell(torch.tensor([tuv], dtype=torch.float32, device=log_depth.device))
-                z = float(log_depth.detach()[0, cell[0]].exp())
-                depth_err.append(z - float(p_c[2]))
+        sim = ev.stack.sim
+        p_c, tuv = true_point_camera(sim), true_point(sim)
+        if p_c is not None and tuv is not None:  # the policy's own depth at the true point's cell, against the truth
+            cell = model.point_cell(torch.tensor([tuv], dtype=torch.float32, device=log_depth.device))
+            depth_err.append(float(log_depth.detach()[0, cell[0]].exp()) - float(p_c[2]))
         if args.xyz and p_c is not None and xyz is None:
             xyz = torch.tensor(p_c, dtype=torch.float32, device=log_depth.device)[None].expand(uv.shape[0], 3)
         return original(uv, log_depth, batch, xyz)

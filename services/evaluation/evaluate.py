@@ -137,6 +137,16 @@ def true_point(sim: Any) -> tuple[float, float] | None:
     return (float(uv[0]), float(uv[1])) if ok else None
 
 
+def true_point_camera(sim: Any) -> np.ndarray | None:
+    """(3,) the act point of :func:`true_point` in the head camera's frame (m, OpenCV axes: z is its
+    depth), or None: what the policy's reach back-projects from its pointer cell and depth."""
+    p = sim.act_point()
+    if p is None:
+        return None
+    T = np.asarray(sim.camera_calibration("head")[1], dtype=np.float64)
+    return T[:3, :3] @ np.asarray(p, np.float64) + T[:3, 3]
+
+
 def _image_size(sim: Any) -> tuple[int, int]:
     """(width, height) the simulator's cameras render at (its default when none is configured)."""
     from services.simulator.robot_mjcf import DEFAULT_IMAGE_SIZE
