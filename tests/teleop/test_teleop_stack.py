@@ -78,3 +78,32 @@ def test_same_seed_same_demonstration_different_seeds_differ(stack):
 def test_scripted_operator_solves_tasks_through_the_full_path(stack, task):
     ok = sum(stack.run_episode(task, seed).success for seed in range(3))
     assert ok >= 2, f"{task}: {ok}/3"
+
+
+def test_takeover_reaches_at_once_and_parks_the_idle_hand_beside_it():
+    """After the pedal the working hand moves within a third of a second (the script's own start),
+    not after the idle hand has been parked (which put ~1.25 s of a still working hand at the head
+    of every one-handed DAgger segment); the idle hand the policy let drift goes back to its
+    parking place meanwhile, and not a step further out."""
+    st = RobotStack(image_size=None, policy=drifting_policy())
+    log = []
+
+    def on_tick(s, out):
+        log.append((s.sim.time, out.mode.value, {side: s.sim.gt.wrist_pose(s.sim.data, side)[:3, 3].copy()
+                                                 for side in ("left", "right")}))
+
+    r = st.run_episode("pick_up_object", 1, driver="policy", plan=InterventionPlan(at=(2.0,)), on_tick=on_tick,
+                       max_time=5.0)
+    hand = st.sim.privileged()["hand"]
+    idle = "right" if hand == "left" else "left"
+    k = [m for _, m, _ in log].index("intervention")
+    t0, _, w0 = log[k]
+    moved = next(t for t, _, w in log[k:] if np.linalg.norm(w[hand] - w0[hand]) > 0.01) - t0
+    assert moved < 0.5, f"the working hand waited {moved:.2f} s after the takeover"
+    idle_moved = next(t for t, _, w in log[k:] if np.linalg.norm(w[idle] - w0[idle]) > 0.01) - t0
+    assert idle_moved < 0.5, "the drifted idle hand is parked at the same time"
+    home = log[0][2][idle]
+    s = 1.0 if idle == "left" else -1.0
+    park = home + np.array([-0.08, s * 0.12, 0.02])
+    assert np.linalg.norm(log[-1][2][idle] - park) < 0.03, "parked where the demonstrations park it"
+    assert r.interventions

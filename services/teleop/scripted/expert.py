@@ -109,11 +109,14 @@ class Expert:
         self.info = sim.privileged()
         self.task = str(self.info["task"])
         self.wrist = {s: self.robot_wrist(s) for s in SIDES}  # desired robot wrist poses (world)
+        self.home = {s: w.copy() for s, w in self.wrist.items()}  # the episode's start poses (parking is relative to them)
         self.hand = {s: np.asarray(sim.joint_state().position[_hand_slice(s)], dtype=np.float64).copy() for s in SIDES}
         self.shift = make_transform(p=np.array([0.0, 0.0, rm.WRIST_FORWARD_SHIFT]))
         self.notes: dict[str, Any] = {}
         self.finished = False
+        self.taken_over = False  #: the script was started again mid-episode, after a policy drove (replan)
         self._gen: Script | None = None
+        self._alongside: list[Script] = []  # primitives that run beside the script (see alongside)
 
     # ------------------------------------------------------------------ running
     def start(self, script: Callable[["Expert"], Script] | None = None) -> None:
@@ -126,10 +129,25 @@ class Expert:
     def replan(self) -> None:
         """Start the task's script again from the current world (after taking over from a policy)."""
         self.wrist = {s: self.robot_wrist(s) for s in SIDES}
+        self.taken_over = True
+        self._alongside = []
         self.start()
+
+    def alongside(self, gen: Script) -> None:
+        """Run ``gen`` beside the script from the next tick on, as a person moves the idle hand
+        while already reaching with the other (used when parking after a takeover)."""
+        self._alongside.append(gen)
 
     def step(self) -> bool:
         """Advance one tick; False once the script has finished (the operator then just holds)."""
+        live = []
+        for g in self._alongside:
+            try:
+                next(g)
+                live.append(g)
+            except StopIteration:
+                pass
+        self._alongside = live
         if self._gen is None or self.finished:
             return False
         try:

@@ -21,10 +21,30 @@ TABLE_Z = rm.TABLE_HEIGHT
 
 
 # ============================================================================ shared skills
-def park(ex: Expert, side: str, dx: float = -0.08, dy: float = 0.12, dz: float = 0.02) -> Script:
-    """Move an idle hand out of the way (back and outward), so the working arm can cross over."""
+PARKED_TOL_M = 0.03  #: an idle hand this near its parking place is left where it is
+
+
+def park(ex: Expert, side: str, dx: float = -0.08, dy: float = 0.12, dz: float = 0.02,
+         relative: bool = False) -> Script:
+    """Move an idle hand out of the way (back and outward), so the working arm can cross over.
+
+    The place is the episode's start pose plus the offset, so parking is idempotent: a script
+    started again after a takeover (:meth:`Expert.replan`) leaves an already parked hand there
+    instead of moving it another step outward while the working hand waits; after a takeover a hand
+    the policy left elsewhere is parked beside the script (:meth:`Expert.alongside`). Sequential
+    parking put 0.6-3.4 s of a still working hand at the head of every one-handed DAgger segment
+    (median 1.25 s of 3-9 s), a mid-task stall for the refinement to learn. ``relative``: from
+    where the hand is now (a hand parked after it has worked)."""
     s = 1.0 if side == "left" else -1.0
-    yield from ex.move_by(side, (dx, s * dy, dz), scale=0.8)
+    start = ex.wrist[side] if relative else ex.home[side]
+    goal = start.copy()
+    goal[:3, 3] += np.array([dx, s * dy, dz])
+    if not relative and np.linalg.norm(ex.wrist[side][:3, 3] - goal[:3, 3]) < PARKED_TOL_M:
+        return
+    if ex.taken_over and not relative:  # after a takeover: park it while the working hand gets going
+        ex.alongside(ex.move(side, goal, scale=0.8))
+        return
+    yield from ex.move(side, goal, scale=0.8)
 
 
 def lifted(ex: Expert, side: str, name: str, z0: float, dz: float) -> bool:
@@ -424,7 +444,7 @@ def pack_two_objects(ex: Expert) -> Script:
         ball = is_ball(ex, name)
         yield from pick_and_place(ex, side, name, goal, hand=WRAP if ball else CLOSED, lift=0.12, above=0.05,
                                   lean=True, depth=0.0 if ball else 0.005)
-        yield from park(ex, side, dx=-0.04, dy=0.08)
+        yield from park(ex, side, dx=-0.04, dy=0.08, relative=True)
     yield from hold(ex, 1.5)
 
 
@@ -560,7 +580,8 @@ def close_laptop(ex: Expert) -> Script:
     ax, ay, az = Rb[:, 0], Rb[:, 1], Rb[:, 2]
     L = 0.16
     phi0 = float(g["angle"])
-    if phi0 > np.pi / 2 + 0.05:
+    hooked = phi0 > np.pi / 2 + 0.05
+    if hooked:
         # open past upright: first hook the fingers over the top edge and pull it toward the body
         yield from _hook_lid(ex, hinge, ax, ay, az, L, phi0)
         g = ex.refresh()["goal"]
@@ -595,7 +616,8 @@ def close_laptop(ex: Expert) -> Script:
             break
     assert best is not None
     _, side, reach, turn = best
-    yield from park(ex, other(side))
+    # after a hook the other hand may have worked: park it from where it is (as the demonstrations did)
+    yield from park(ex, other(side), relative=hooked)
     start = hand_at(side, phi0, reach, 0.012, turn)
     high = start.copy()  # above and behind the contact, but not so high that the arm cannot get there
     high[2, 3] += 0.06
