@@ -329,13 +329,18 @@ def dagger_round_command(
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (default: the checkpoint's)")] = None,
     approach: Annotated[str, typer.Option(help="the operator's way onto grasps and presses when correcting: hover or "
                                                "sweep (use the demonstrations')")] = "hover",
+    keep_failed_segments: Annotated[bool, typer.Option(help="also write corrections that ran to the end of an "
+                                                           "attempt that still failed")] = False,
 ) -> None:
     """One DAgger collection round: the policy drives, the scripted operator watches and takes over when
-    the attempt stalls, corrects, and hands back; only the intervention segments are written.
+    the attempt stalls, corrects, and hands back; only the intervention segments are written (not the
+    corrections that ran to the end of a failed attempt, unless --keep-failed-segments).
 
     Refine on them with ``egosteer train dagger --shards robot=DEMOS --shards dagger=OUT/*.tar
-    --weight dagger=3 --segments dagger=intervention``; add ``--set data.balance=task`` to keep every
-    task's share equal (segments come mostly from the tasks the policy fails)."""
+    --segments dagger=intervention``, weighting the two so that a segment frame is drawn about as
+    often as a demonstration frame (each dataset's share is weight x sqrt(frames)). Few segments
+    weighted up (``--weight dagger=3``, or ``--set data.balance=task``, which gives 4 segments a
+    fifth of their task) cost the tasks that worked (benchmarks/README.md, sessions 8-24)."""
     import json
     import time
     from dataclasses import asdict
@@ -357,7 +362,8 @@ def dagger_round_command(
 
     try:
         s = dagger_round(checkpoint, names, attempts, out, seed0=seed0, plan=plan, latency_steps=latency_steps,
-                         image_size=(width, height), noise_scale=noise_scale, on_attempt=said, approach=approach)
+                         image_size=(width, height), noise_scale=noise_scale, on_attempt=said, approach=approach,
+                         keep_failed=keep_failed_segments)
     except (EvalError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
@@ -365,5 +371,6 @@ def dagger_round_command(
                "checkpoint": str(checkpoint), "wall_s": time.perf_counter() - state["t0"]}
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     typer.echo(f"{s.attempts} attempts, {s.successes} successes, {s.interventions} interventions -> {s.segments} segments "
-               f"({s.segment_frames} frames; {s.policy_frames} policy-driven frames not written); handover success "
+               f"({s.segment_frames} frames; {s.policy_frames} policy-driven frames and {s.failed_segments} failed "
+               f"corrections not written); handover success "
                f"{s.handover_success_rate:.0%}; wrote {', '.join(s.shards) or 'no shards'} and {out / 'summary.json'}")

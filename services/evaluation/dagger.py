@@ -71,6 +71,7 @@ class DaggerSummary:
     handovers_ok: int = 0  # interventions after which the attempt went on to succeed
     segments: int = 0
     segment_frames: int = 0
+    failed_segments: int = 0  # corrections that ran to the end of an attempt that still failed: not written
     policy_frames: int = 0  # recorded frames the policy drove: never written
     shards: list[str] = field(default_factory=list)
     per_task: dict[str, dict[str, int]] = field(default_factory=dict)
@@ -84,11 +85,15 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
                  plan: Any | None = None, latency_steps: int = 4, image_size: tuple[int, int] = (160, 120),
                  min_segment: int = 8, on_attempt: Any | None = None,
                  noise_scale: float | None = None, cameras: tuple[str, ...] | None = None,
-                 approach: str = "hover") -> DaggerSummary:
+                 approach: str = "hover", keep_failed: bool = False) -> DaggerSummary:
     """Run ``episodes`` policy attempts per task with a watching operator; write intervention segments.
 
     ``approach``: how the operator comes onto grasps and presses when correcting ("hover" or
-    "sweep", :class:`services.teleop.scripted.expert.Style`); match the demonstrations'."""
+    "sweep", :class:`services.teleop.scripted.expert.Style`); match the demonstrations'.
+    A segment the operator drove to the end of an attempt that still failed is a correction that
+    did not work (the box it could not lift from where the policy left it): it is counted in
+    ``failed_segments`` and not written unless ``keep_failed``. Segments handed back to the policy
+    are always written (what came after them is the policy's)."""
     import torch
 
     from services.evaluation.evaluate import check_checkpoint, check_tasks
@@ -114,7 +119,8 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     writer = RobotShardWriter(out, prefix="dagger", episodes_per_shard=64)
     try:
         for task in tasks:
-            pt = summary.per_task.setdefault(task, {"attempts": 0, "successes": 0, "interventions": 0, "segments": 0})
+            pt = summary.per_task.setdefault(task, {"attempts": 0, "successes": 0, "interventions": 0, "segments": 0,
+                                                     "failed_segments": 0})
             for seed in range(seed0, seed0 + episodes):
                 rec = EpisodeRecorder(cameras=cameras, depth=False, keep_failures=True)
                 driver.reset(seed=seed)
@@ -134,6 +140,10 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
                 flags = np.asarray(rep.intervention, bool)
                 summary.policy_frames += int((~flags).sum())
                 for k, (a, b) in enumerate(segments(flags, min_segment)):
+                    if not (res.success or keep_failed) and b >= len(flags):
+                        summary.failed_segments += 1
+                        pt["failed_segments"] += 1
+                        continue
                     writer.write(crop_robot(rep, a, b, f"i{k}"))
                     summary.segments += 1
                     pt["segments"] += 1

@@ -52,3 +52,23 @@ def test_round_writes_only_intervention_frames(tmp_path):
         "the policy sees the chest camera, so its refinement data must carry it"
     assert robot[0].act_point is not None and len(robot[0].act_point) == len(eps[0]), \
         "the act-point label is cut with the segment (the trainer's loader rejects a longer one)"
+
+
+@pytest.mark.slow
+def test_a_correction_that_fails_is_not_written_unless_asked(tmp_path):
+    """The operator takes over half a second before the time limit, so its correction cannot finish:
+    a failed correction is a wrong label, dropped and counted, and kept only on request."""
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+    from services.teleop.scripted.operator import InterventionPlan
+
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    ck = save_checkpoint(tmp_path / "ck", build_model(cfg, seed=0), default_transform(cfg))
+    late = InterventionPlan(at=(14.5,), on_stall=False, max_interventions=1)
+    s = dagger_round(ck, ["press_button"], 1, tmp_path / "drop", seed0=20_000, plan=late)
+    assert s.attempts == 1 and s.interventions == 1 and s.successes == 0
+    assert s.failed_segments == 1 and s.segments == 0 and s.segment_frames == 0 and not s.shards
+    assert s.per_task["press_button"]["failed_segments"] == 1
+    k = dagger_round(ck, ["press_button"], 1, tmp_path / "keep", seed0=20_000, plan=late,
+                     keep_failed=True)
+    assert k.failed_segments == 0 and k.segments == 1 and 12 <= k.segment_frames <= 16, "0.5 s at 30 Hz"
