@@ -140,14 +140,7 @@ class Expert:
 
     def step(self) -> bool:
         """Advance one tick; False once the script has finished (the operator then just holds)."""
-        live = []
-        for g in self._alongside:
-            try:
-                next(g)
-                live.append(g)
-            except StopIteration:
-                pass
-        self._alongside = live
+        self._alongside = advance_all(self._alongside)
         if self._gen is None or self.finished:
             return False
         try:
@@ -489,16 +482,21 @@ class Expert:
         """Run several primitives at once (both hands), tick-locked, until all have finished."""
         live = list(gens)
         while live:
-            nxt = []
-            for g in live:
-                try:
-                    next(g)
-                    nxt.append(g)
-                except StopIteration:
-                    pass
-            live = nxt
+            live = advance_all(live)
             if live:
                 yield
+
+
+def advance_all(gens: list[Script]) -> list[Script]:
+    """One tick of every generator; the ones that have not finished yet."""
+    live = []
+    for g in gens:
+        try:
+            next(g)
+            live.append(g)
+        except StopIteration:
+            pass
+    return live
 
 
 def _hand_slice(side: str) -> slice:
