@@ -22,6 +22,7 @@ from collections import defaultdict
 import numpy as np
 
 MOVED_M = 0.01  # the instructed hand has started once its wrist is this far from the takeover pose
+STALL_S = (2.95, 3.10)  # a takeover in this window came the moment dagger-round's default 3 s stall timer ran out
 
 
 def main() -> None:
@@ -55,14 +56,15 @@ def main() -> None:
             if idle:
                 s = idle[0]
                 idle_m = float(np.linalg.norm(seg[min(k, len(seg) - 1), HAND_SLICES[s].wrist_pos] - seg[0, HAND_SLICES[s].wrist_pos]))
-            start = info.get("dagger_segment", [0, 0])[0] / float(info.get("fps", 30.0))
-            rows[str(info.get("task"))].append((k / 30.0, idle_m, len(seg) / 30.0, start, bool(info.get("success"))))
+            fps = float(info.get("fps", 30.0))
+            start = info.get("dagger_segment", [0, 0])[0] / fps
+            rows[str(info.get("task"))].append((k / fps, idle_m, len(seg) / fps, start, bool(info.get("success"))))
     print(f"{'task':16s} {'n':>3s} {'still (s) med/max':>18s} {'idle hand moved (cm)':>21s} {'segment (s)':>11s} "
           f"{'takeover (s) med':>16s} {'at 3.0-3.1 s':>12s} {'failed':>6s}")
     for task in sorted(rows):
         a = np.array([r[:4] for r in rows[task]])
         ok = [r[4] for r in rows[task]]
-        at3 = int(np.sum((a[:, 3] > 2.95) & (a[:, 3] < 3.1)))
+        at3 = int(np.sum((a[:, 3] > STALL_S[0]) & (a[:, 3] < STALL_S[1])))
         print(f"{task:16s} {len(a):3d} {np.median(a[:, 0]):9.2f} / {a[:, 0].max():5.2f} {100 * np.median(a[:, 1]):21.1f} "
               f"{np.median(a[:, 2]):11.1f} {np.median(a[:, 3]):16.2f} {at3:12d} {len(ok) - sum(ok):6d}")
 

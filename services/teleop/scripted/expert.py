@@ -135,7 +135,8 @@ class Expert:
 
     def alongside(self, gen: Script) -> None:
         """Run ``gen`` beside the script from the next tick on, as a person moves the idle hand
-        while already reaching with the other (used when parking after a takeover)."""
+        while already reaching with the other (used when parking after a takeover). It writes the
+        hand's wish every tick until it ends, so give it a hand the script leaves alone meanwhile."""
         self._alongside.append(gen)
 
     def step(self) -> bool:

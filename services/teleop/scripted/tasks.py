@@ -36,15 +36,16 @@ def park(ex: Expert, side: str, dx: float = -0.08, dy: float = 0.12, dz: float =
     (median 1.25 s of 3-9 s), a mid-task stall for the refinement to learn. ``relative``: from
     where the hand is now (a hand parked after it has worked)."""
     s = 1.0 if side == "left" else -1.0
-    start = ex.wrist[side] if relative else ex.home[side]
-    goal = start.copy()
+    goal = (ex.wrist[side] if relative else ex.home[side]).copy()
     goal[:3, 3] += np.array([dx, s * dy, dz])
-    if not relative and np.linalg.norm(ex.wrist[side][:3, 3] - goal[:3, 3]) < PARKED_TOL_M:
+    if relative:
+        yield from ex.move(side, goal, scale=0.8)
+    elif np.linalg.norm(ex.wrist[side][:3, 3] - goal[:3, 3]) < PARKED_TOL_M:
         return
-    if ex.taken_over and not relative:  # after a takeover: park it while the working hand gets going
+    elif ex.taken_over:  # after a takeover: park it while the working hand gets going
         ex.alongside(ex.move(side, goal, scale=0.8))
-        return
-    yield from ex.move(side, goal, scale=0.8)
+    else:
+        yield from ex.move(side, goal, scale=0.8)
 
 
 def lifted(ex: Expert, side: str, name: str, z0: float, dz: float) -> bool:
