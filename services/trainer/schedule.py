@@ -23,7 +23,8 @@ from torch import nn
 from services.trainer.config import GROUPS, OptimConfig
 
 #: parts new to the pretrained backbone: they learn at the expert's rate from the first step
-NEW_BACKBONE_PARTS = ("backbone.proprio_encoder.", "backbone.proprio_mask_token", "point_depth.")
+NEW_BACKBONE_PARTS = ("backbone.proprio_encoder.", "backbone.proprio_mask_token", "point_depth.",
+                      "point_offset.")
 
 
 def module_group(name: str) -> str:

@@ -299,6 +299,12 @@ class ActPointConfig:
     #: wrist, on the point. Why: at a scripted grasp the wrist is 15-18 cm from the object's centre, an
     #: offset the network would otherwise have to learn to scale with lam.
     reach_site: str = "wrist"
+    #: a sub-cell offset head: the point is the best cell's centre plus an offset (in cell units)
+    #: regressed from that cell's token, trained with L1 against the label. Why: a cell of the
+    #: merged-token grid is 16 px, about 15 cm on the table at 128x96, and the soft-argmax over the
+    #: 3x3 neighbourhood left the labelled point 7 px off offline (session 24), where a grasp needs ~2 cm.
+    offset: bool = False
+    offset_loss_weight: float = 1.0
 
 
 @dataclass
@@ -361,6 +367,10 @@ class EgoSteerConfig:
             raise ValueError("act_point.reach_fraction moves along the reach: set act_point.reach")
         if ap.reach_site not in REACH_SITES:
             raise ValueError(f"act_point.reach_site must be one of {REACH_SITES}, got {ap.reach_site!r}")
+        if ap.offset and not ap.enabled:
+            raise ValueError("act_point.offset refines the pointer's cell: set act_point.enabled")
+        if ap.offset_loss_weight < 0:
+            raise ValueError("act_point.offset_loss_weight must be >= 0")
         if ap.reach_scale_m <= 0 or ap.depth_loss_weight < 0:
             raise ValueError("act_point.reach_scale_m must be > 0 and depth_loss_weight >= 0")
         return self

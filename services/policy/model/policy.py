@@ -81,6 +81,12 @@ class EgoSteerPolicy(nn.Module):
         ap = config.act_point
         # log depth (m) of every head-camera cell, read at the pointer's cell (act_point.reach)
         self.point_depth = nn.Linear(config.backbone.hidden_size, 1) if ap.enabled and ap.reach else None
+        # sub-cell offset (cell units) of the point in every head-camera cell (act_point.offset);
+        # zero at first, so a checkpoint that gains it points at its best cell's centre
+        self.point_offset = nn.Linear(config.backbone.hidden_size, 2) if ap.enabled and ap.offset else None
+        if self.point_offset is not None:
+            nn.init.zeros_(self.point_offset.weight)
+            nn.init.zeros_(self.point_offset.bias)
 
     # ------------------------------------------------------------------ shared
     @property
@@ -155,11 +161,21 @@ class EgoSteerPolicy(nn.Module):
     def _pointer(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(logits, estimated point, (B, n) log depth of every cell or None without ``act_point.reach``)."""
+        return self._pointer_keys(kv, batch)[:3]
+
+    def _pointer_keys(self, kv: BackboneOutput, batch: dict[str, torch.Tensor]
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """:meth:`_pointer` and the (B, n, D) head-camera tokens it scored."""
         logits, has_head, keys = self._head_scores(kv, batch)
-        est = self.point_estimate(logits.detach())
+        if self.point_offset is None:
+            est = self.point_estimate(logits.detach())
+        else:
+            best = logits.detach().argmax(1)
+            off = self.point_offset(keys.detach()[torch.arange(keys.shape[0], device=keys.device), best]).float()
+            est = self.cell_centres(best) + off.detach() * self._cell_size(off)
         est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
         log_depth = self.point_depth(keys).squeeze(-1).float() if self.point_depth is not None else None
-        return logits, est, log_depth
+        return logits, est, log_depth, keys
 
     def reach_of(self, uv: torch.Tensor, log_depth: torch.Tensor, batch: dict[str, torch.Tensor],
                  xyz: torch.Tensor | None = None) -> torch.Tensor:
@@ -185,6 +201,16 @@ class EgoSteerPolicy(nn.Module):
         if "action_pos_scale" not in batch:
             raise KeyError("act_point.reach_fraction needs 'action_pos_scale' in the batch (the transform writes it)")
         return batch["action_pos_scale"].to(self.device).float()
+
+    def cell_centres(self, cells: torch.Tensor) -> torch.Tensor:
+        """(B, 2) normalised image coordinates of the centres of cells (B,)."""
+        rows, cols = self.point_grid
+        return torch.stack([((cells % cols).float() + 0.5) / cols, ((cells // cols).float() + 0.5) / rows], dim=1)
+
+    def _cell_size(self, like: torch.Tensor) -> torch.Tensor:
+        """(2,) one cell's width and height in normalised image coordinates."""
+        rows, cols = self.point_grid
+        return like.new_tensor([1.0 / cols, 1.0 / rows])
 
     def point_cell(self, uv: torch.Tensor) -> torch.Tensor:
         """(B,) index of the grid cell that holds each normalised point."""
@@ -299,7 +325,7 @@ class EgoSteerPolicy(nn.Module):
         ap = self.config.act_point
         if not ap.enabled:
             return None, None, None, {}
-        logits, est, log_depth = self._pointer(kv, batch)
+        logits, est, log_depth, keys = self._pointer_keys(kv, batch)
         if "point_uv" not in batch:
             reach = self.reach_of(est, log_depth, batch) if log_depth is not None else None
             return est, reach, None, {}
@@ -321,6 +347,13 @@ class EgoSteerPolicy(nn.Module):
         acc = (logits[valid].argmax(1) == target).float().mean()
         err = (est[valid] - uv[valid]).norm(dim=1).mean()
         metrics = {"loss/act_point": float(ce.detach()), "act_point/acc": float(acc), "act_point/err": float(err)}
+        if self.point_offset is not None:  # regressed at the labelled cell, whatever the pointer chose
+            at = keys[valid].gather(1, target[:, None, None].expand(-1, 1, keys.shape[-1])).squeeze(1)
+            pred = self.point_offset(at)
+            want = (uv[valid] - self.cell_centres(target)) / self._cell_size(uv)
+            l_off = (pred.float() - want).abs().mean()
+            loss = loss + ap.offset_loss_weight * l_off
+            metrics["loss/act_offset"] = float(l_off.detach())
         if log_depth is not None:
             z = batch["point_xyz"].to(self.device).float()[valid, 2].clamp_min(1e-3)
             pred = log_depth[valid].gather(1, target[:, None]).squeeze(1)
