@@ -154,11 +154,10 @@ def install_reach_taps(model, seen: dict) -> None:
         raise SystemExit("--reach needs an act_point.reach checkpoint")
     original = model.reach_of
 
-    def reach_of(uv, log_depth, batch, xyz=None):
-        feats = original(uv, log_depth, batch, xyz)
-        cell = model.point_cell(uv)[:, None]
+    def reach_of(uv, log_depth, batch, xyz=None, slope=None):
+        feats = original(uv, log_depth, batch, xyz, slope)
         seen["uv"] = uv.detach().float().cpu().numpy()
-        seen["depth"] = log_depth.detach().gather(1, cell).squeeze(1).exp().cpu().numpy()
+        seen["depth"] = model.point_log_depth(uv, log_depth.detach(), slope).exp().cpu().numpy()
         seen["reach_m"] = reach_metres(feats, ap.reach_scale_m).detach().float().cpu().numpy()
         seen["lam_steps"] = []
         return feats

@@ -59,15 +59,16 @@ def main() -> None:
     depth_err: list[float] = []
     original = model.reach_of
 
-    def reach_of(uv, log_depth, batch, xyz=None):
+    def reach_of(uv, log_depth, batch, xyz=None, slope=None):
         sim = ev.stack.sim
         p_c, tuv = true_point_camera(sim), true_point(sim)
-        if p_c is not None and tuv is not None:  # the policy's own depth at the true point's cell, against the truth
-            cell = model.point_cell(torch.tensor([tuv], dtype=torch.float32, device=log_depth.device))
-            depth_err.append(float(log_depth.detach()[0, cell[0]].exp()) - float(p_c[2]))
+        if p_c is not None and tuv is not None:  # the policy's own depth at the true point, against the truth
+            at = torch.tensor([tuv], dtype=torch.float32, device=log_depth.device)
+            d = model.point_log_depth(at, log_depth.detach()[:1], None if slope is None else slope.detach()[:1])
+            depth_err.append(float(d[0].exp()) - float(p_c[2]))
         if args.xyz and p_c is not None and xyz is None:
             xyz = torch.tensor(p_c, dtype=torch.float32, device=log_depth.device)[None].expand(uv.shape[0], 3)
-        return original(uv, log_depth, batch, xyz)
+        return original(uv, log_depth, batch, xyz, slope)
 
     model.reach_of = reach_of
     seeds = parse_seeds(args.seeds)

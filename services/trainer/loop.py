@@ -119,7 +119,7 @@ def build_run_model(cfg: TrainConfig, model_cfg: Any, device: torch.device):
             state = {**{k: v for k, v in model.state_dict().items() if k.startswith("world_model.")},
                      **src.model.state_dict()}
         missing, unexpected = model.load_state_dict(state, strict=False)
-        fresh = ("backbone.point_head.", "action_expert.point_embed.", "point_depth.", "point_offset.", "action_expert.reach_embed.",
+        fresh = ("backbone.point_head.", "action_expert.point_embed.", "point_depth.", "point_offset.", "point_depth_slope.", "action_expert.reach_embed.",
                  "action_expert.reach_gain.", "action_expert.reach_fraction.")
         for prefix in fresh:  # a pointer head or act-point embedding added now starts from its initialisation
             if any(k.startswith(prefix) for k in missing):

@@ -88,3 +88,68 @@ def test_the_offset_head_needs_the_act_point():
     cfg.act_point.offset = True
     with pytest.raises(ValueError, match="act_point.enabled"):
         cfg.validate()
+
+
+def test_the_depth_is_read_at_the_refined_point():
+    cfg = _cfg()
+    cfg.act_point.depth_slope = True
+    cfg.validate()
+    model = build_model(cfg, seed=0).eval()
+    rows, cols = model.point_grid
+    log_depth = torch.zeros(1, rows * cols)
+    log_depth[0, 5] = 0.1
+    slope = torch.zeros(1, rows * cols, 2)
+    slope[0, 5] = torch.tensor([0.2, -0.4])
+    centre = model.cell_centres(torch.tensor([5]))
+    uv = centre + torch.tensor([[0.25 / cols, 0.5 / rows]]) * 0.9  # 0.225 and 0.45 of a cell off the centre
+    got = model.point_log_depth(uv, log_depth, slope)
+    np.testing.assert_allclose(got.numpy(), [0.1 + 0.2 * 0.225 - 0.4 * 0.45], atol=1e-5)
+    np.testing.assert_allclose(model.point_log_depth(uv, log_depth).numpy(), [0.1], atol=1e-6)
+    with pytest.raises(ValueError, match="depth_slope"):
+        c2 = act_point_config(teacher_p=1.0, reach=True)
+        c2.act_point.depth_slope = True
+        c2.validate()
+
+
+def _plane_label(cfg, rng, cell_uv0, cell_size) -> dict:
+    """A labelled sample whose act point lies somewhere in one cell, at a depth that grows down the
+    image (as the table does under a camera looking down on it): 10 cm across the cell."""
+    s = raw_sample(cfg, rng, cameras=("head",))
+    uv = cell_uv0 + rng.uniform(0.05, 0.95, 2) * cell_size
+    z = 0.6 + 0.1 * (uv[1] - cell_uv0[1]) / cell_size[1]
+    K = s["intrinsics"]["head"]
+    px = uv * [128, 96] - 0.5
+    s["act_point"] = np.array([(px[0] - K[0, 2]) / K[0, 0] * z, (px[1] - K[1, 2]) / K[1, 1] * z, z])
+    return s
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_the_depth_slope_learns_the_depth_across_a_cell(seed):
+    losses = {}
+    for slope_on in (False, True):
+        cfg = _cfg()
+        cfg.act_point.depth_slope = slope_on
+        cfg.validate()
+        tf = default_transform(cfg)
+        torch.manual_seed(seed)
+        model = build_model(cfg, seed=seed).train()
+        with torch.no_grad():  # start both at the mean depth: what is left to learn is the slope
+            model.point_depth.weight.zero_()
+            model.point_depth.bias.fill_(float(np.log(0.65)))
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+        rng = np.random.default_rng(seed)
+        rows, cols = model.point_grid
+        size = np.array([1.0 / cols, 1.0 / rows])
+        cell0 = np.array([cols // 2, rows // 2]) * size
+        hist = []
+        for step in range(80):
+            batch = tf.collate([tf(_plane_label(cfg, rng, cell0, size), train=True, rng=rng) for _ in range(4)])
+            out = model.compute_loss(batch, generator=torch.Generator().manual_seed(step))
+            opt.zero_grad()
+            out.loss.backward()
+            opt.step()
+            hist.append(out.metrics["loss/act_depth"])
+        losses[slope_on] = float(np.mean(hist[-15:]))
+    # without the slope the best a cell can do is the median depth (mean |error| ~ 1/4 of the 0.15 log
+    # range); with it, the label's place in the cell explains the depth
+    assert losses[True] < 0.6 * losses[False], losses

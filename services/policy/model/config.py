@@ -305,6 +305,12 @@ class ActPointConfig:
     #: 3x3 neighbourhood left the labelled point 7 px off offline (session 24), where a grasp needs ~2 cm.
     offset: bool = False
     offset_loss_weight: float = 1.0
+    #: with ``offset`` and ``reach``: the depth head also gives, per cell, the slope of log depth
+    #: across the cell, so the depth is read at the refined point, not at the cell's centre. Why: a
+    #: 16-px cell spans ~10 cm of depth on the table as the head camera looks down on it, about the
+    #: depth head's whole offline error (L1 0.028 on log depth, ~2.4 cm at 0.8 m), and the hand closed
+    #: 3-4 cm above the ball where the depth was 3 cm short (session 24's probe).
+    depth_slope: bool = False
 
 
 @dataclass
@@ -369,6 +375,8 @@ class EgoSteerConfig:
             raise ValueError(f"act_point.reach_site must be one of {REACH_SITES}, got {ap.reach_site!r}")
         if ap.offset and not ap.enabled:
             raise ValueError("act_point.offset refines the pointer's cell: set act_point.enabled")
+        if ap.depth_slope and not (ap.offset and ap.reach):
+            raise ValueError("act_point.depth_slope reads the depth at the offset point: set act_point.offset and reach")
         if ap.offset_loss_weight < 0:
             raise ValueError("act_point.offset_loss_weight must be >= 0")
         if ap.reach_scale_m <= 0 or ap.depth_loss_weight < 0:

@@ -87,6 +87,12 @@ class EgoSteerPolicy(nn.Module):
         if self.point_offset is not None:
             nn.init.zeros_(self.point_offset.weight)
             nn.init.zeros_(self.point_offset.bias)
+        # d(log depth) / d(offset in cell units) of every cell (act_point.depth_slope); zero at first
+        self.point_depth_slope = (nn.Linear(config.backbone.hidden_size, 2)
+                                  if ap.enabled and ap.reach and ap.depth_slope else None)
+        if self.point_depth_slope is not None:
+            nn.init.zeros_(self.point_depth_slope.weight)
+            nn.init.zeros_(self.point_depth_slope.bias)
 
     # ------------------------------------------------------------------ shared
     @property
@@ -177,14 +183,31 @@ class EgoSteerPolicy(nn.Module):
         log_depth = self.point_depth(keys).squeeze(-1).float() if self.point_depth is not None else None
         return logits, est, log_depth, keys
 
+    def depth_slopes(self, keys: torch.Tensor) -> torch.Tensor | None:
+        """(B, n, 2) slope of log depth across every cell (``act_point.depth_slope``), else None."""
+        return self.point_depth_slope(keys).float() if self.point_depth_slope is not None else None
+
+    def point_log_depth(self, uv: torch.Tensor, log_depth: torch.Tensor, slope: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """(B,) log depth at normalised points ``uv`` (B, 2): their cell's, plus the cell's slope times
+        the point's offset from the cell's centre where ``slope`` (B, n, 2) is given."""
+        cell = self.point_cell(uv)
+        d = log_depth.gather(1, cell[:, None]).squeeze(1)
+        if slope is None:
+            return d
+        off = (uv.float() - self.cell_centres(cell)) / self._cell_size(uv.float())
+        g = slope.gather(1, cell[:, None, None].expand(-1, 1, 2)).squeeze(1)
+        return d + (g * off).sum(-1)
+
     def reach_of(self, uv: torch.Tensor, log_depth: torch.Tensor, batch: dict[str, torch.Tensor],
-                 xyz: torch.Tensor | None = None) -> torch.Tensor:
+                 xyz: torch.Tensor | None = None, slope: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 14) reach features of normalised points ``uv`` (B, 2) at the depth the head predicts for
-        their cells, or of camera-frame points ``xyz`` (B, 3) where given (rows with NaN fall back)."""
+        them (:meth:`point_log_depth`), or of camera-frame points ``xyz`` (B, 3) where given (rows with
+        NaN fall back)."""
         missing = [k for k in ("head_k", "state_t") if k not in batch]
         if missing:
             raise KeyError(f"act_point.reach needs {missing} in the batch (the transform writes them)")
-        depth = log_depth.detach().gather(1, self.point_cell(uv)[:, None]).squeeze(1).exp()
+        depth = self.point_log_depth(uv, log_depth.detach(), None if slope is None else slope.detach()).exp()
         head_k = batch["head_k"].to(self.device).float()
         known = head_k[:, 0] > 0  # no head camera: no point to reach for, the features are zero
         p = backproject(uv, depth, torch.where(known[:, None], head_k, torch.ones_like(head_k)))
@@ -326,8 +349,9 @@ class EgoSteerPolicy(nn.Module):
         if not ap.enabled:
             return None, None, None, {}
         logits, est, log_depth, keys = self._pointer_keys(kv, batch)
+        slope = self.depth_slopes(keys)
         if "point_uv" not in batch:
-            reach = self.reach_of(est, log_depth, batch) if log_depth is not None else None
+            reach = self.reach_of(est, log_depth, batch, slope=slope) if log_depth is not None else None
             return est, reach, None, {}
         uv = batch["point_uv"].to(self.device).float()
         valid = batch["point_valid"].to(self.device).bool()
@@ -338,7 +362,7 @@ class EgoSteerPolicy(nn.Module):
             if "point_xyz" not in batch:
                 raise KeyError("act_point.reach trains on 'point_xyz' (the transform writes it)")
             xyz = batch["point_xyz"].to(self.device).float()
-            reach = self.reach_of(point, log_depth, batch, torch.where(teach[:, None], xyz, float("nan")))
+            reach = self.reach_of(point, log_depth, batch, torch.where(teach[:, None], xyz, float("nan")), slope)
         if not bool(valid.any()):
             return point, reach, None, {}
         target = self.point_cell(uv[valid])
@@ -356,7 +380,8 @@ class EgoSteerPolicy(nn.Module):
             metrics["loss/act_offset"] = float(l_off.detach())
         if log_depth is not None:
             z = batch["point_xyz"].to(self.device).float()[valid, 2].clamp_min(1e-3)
-            pred = log_depth[valid].gather(1, target[:, None]).squeeze(1)
+            # at the label itself: its cell's depth, plus the slope times where in the cell it lies
+            pred = self.point_log_depth(uv[valid], log_depth[valid], None if slope is None else slope[valid])
             l_depth = (pred - z.log()).abs().mean()
             loss = loss + ap.depth_loss_weight * l_depth
             metrics["loss/act_depth"] = float(l_depth.detach())
@@ -419,10 +444,10 @@ class EgoSteerPolicy(nn.Module):
             raise ValueError("this checkpoint has no act point (act_point.enabled is false)")
         reach = None
         if self.config.act_point.enabled:
-            _, est, log_depth = self._pointer(kv, batch)
+            _, est, log_depth, keys = self._pointer_keys(kv, batch)
             point = est if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
             if log_depth is not None:
-                reach = self.reach_of(point, log_depth, batch)
+                reach = self.reach_of(point, log_depth, batch, slope=self.depth_slopes(keys))
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
