@@ -31,7 +31,7 @@ from services.trainer.config import ConfigError, TrainConfig, load_config, valid
 
 log = logging.getLogger("egosteer.trainer")
 #: compute_loss metrics logged as they come (window means): the act-point pointer's loss, accuracy, error
-EXTRA_METRICS = ("loss/act_point", "loss/act_depth", "act_point/")
+EXTRA_METRICS = ("loss/act_point", "loss/act_depth", "loss/act_offset", "act_point/")
 
 
 @dataclass
