@@ -59,6 +59,13 @@ class InputConfig:
     image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)  # Qwen3-VL image processor
     image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
     chat_template: bool = True  # wrap the prompt in <|im_start|>user ... <|im_end|>
+    #: training only: with probability ``state_jitter_p`` both wrists' positions in the state history
+    #: are moved by one offset ~ N(0, state_jitter_m^2) per axis and hand, the chunk's absolute
+    #: targets kept, so the relative actions (and the reach) must make up the offset. Why: the expert
+    #: followed the reach by a fraction (lam 0.1-0.3) and planned half the demonstrated descent; seen
+    #: off its path, a policy learns to go to where the demonstration went, not to move as it moved.
+    state_jitter_m: float = 0.0
+    state_jitter_p: float = 0.0
 
 
 @dataclass
@@ -347,6 +354,8 @@ class EgoSteerConfig:
             raise ValueError(f"drop_camera {i.drop_camera!r} is not one of {i.cameras}")
         if self.flow.wrist_pos_weight <= 0:
             raise ValueError("flow.wrist_pos_weight must be > 0")
+        if i.state_jitter_m < 0 or not 0.0 <= i.state_jitter_p <= 1.0:
+            raise ValueError("inputs.state_jitter_m must be >= 0 and state_jitter_p in [0, 1]")
         if not 0.0 <= self.flow.slow_prefix_p <= 1.0:
             raise ValueError("flow.slow_prefix_p must be in [0, 1]")
         if not 0.0 <= self.flow.prefix_drift_p <= 1.0 or self.flow.prefix_drift_m < 0:

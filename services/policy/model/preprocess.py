@@ -378,6 +378,11 @@ class EgoSteerTransform:
         if sh.shape != (i.history_frames, STATE_DIM) or not np.all(np.isfinite(sh)):
             raise InputError(f"state_history must be finite ({i.history_frames}, 48), got {sh.shape}")
         states_c = change_frame(sh, T)
+        has_targets = "actions" in sample and sample["actions"] is not None
+        if train and has_targets and i.state_jitter_m > 0 and rng.random() < i.state_jitter_p:
+            states_c = states_c.copy()  # the whole history moves with the hand: its velocity is kept
+            for dims in (WRIST_POS_DIMS[:3], WRIST_POS_DIMS[3:]):
+                states_c[:, dims] += rng.normal(0.0, i.state_jitter_m, 3)
         state_t = states_c[-1]
         out: dict[str, Any] = {
             "input_ids": np.asarray(ids, dtype=np.int64),
@@ -393,7 +398,7 @@ class EgoSteerTransform:
         has_head = images.get("head") is not None and "head" in intr
         if has_head:
             out["head_k"] = normalised_intrinsics(intr["head"], np.asarray(images["head"]).shape[1:3])
-        if "actions" in sample and sample["actions"] is not None:
+        if has_targets:
             out.update(self._training_targets(sample, T, state_t))
             uv, ok, xyz = np.zeros(2, np.float32), False, np.zeros(3, np.float32)
             if sample.get("act_point") is not None and has_head:
