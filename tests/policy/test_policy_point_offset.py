@@ -83,13 +83,6 @@ def test_the_offset_head_learns_where_in_the_cell_the_label_lies():
     assert err.max() < 0.5 * np.abs(want).max(), f"refined {err} cells off, the centre {np.abs(want)}"
 
 
-def test_the_offset_head_needs_the_act_point():
-    cfg = get_config("egosteer-tiny")
-    cfg.act_point.offset = True
-    with pytest.raises(ValueError, match="act_point.enabled"):
-        cfg.validate()
-
-
 def test_the_depth_is_read_at_the_refined_point():
     cfg = _cfg()
     cfg.act_point.depth_slope = True
@@ -105,10 +98,16 @@ def test_the_depth_is_read_at_the_refined_point():
     got = model.point_log_depth(uv, log_depth, slope)
     np.testing.assert_allclose(got.numpy(), [0.1 + 0.2 * 0.225 - 0.4 * 0.45], atol=1e-5)
     np.testing.assert_allclose(model.point_log_depth(uv, log_depth).numpy(), [0.1], atol=1e-6)
-    with pytest.raises(ValueError, match="depth_slope"):
-        c2 = act_point_config(teacher_p=1.0, reach=True)
-        c2.act_point.depth_slope = True
-        c2.validate()
+
+
+def test_the_refinements_need_what_they_refine():
+    offset_alone = get_config("egosteer-tiny")
+    offset_alone.act_point.offset = True
+    slope_without_offset = act_point_config(teacher_p=1.0, reach=True)
+    slope_without_offset.act_point.depth_slope = True
+    for cfg, match in ((offset_alone, "act_point.enabled"), (slope_without_offset, "depth_slope")):
+        with pytest.raises(ValueError, match=match):
+            cfg.validate()
 
 
 def _plane_label(cfg, rng, cell_uv0, cell_size) -> dict:

@@ -173,12 +173,7 @@ class EgoSteerPolicy(nn.Module):
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
         """:meth:`_pointer` and the (B, n, D) head-camera tokens it scored."""
         logits, has_head, keys = self._head_scores(kv, batch)
-        if self.point_offset is None:
-            est = self.point_estimate(logits.detach())
-        else:
-            best = logits.detach().argmax(1)
-            off = self.point_offset(keys.detach()[torch.arange(keys.shape[0], device=keys.device), best]).float()
-            est = self.cell_centres(best) + off.detach() * self._cell_size(off)
+        est = self.point_estimate(logits.detach(), keys.detach())
         est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
         log_depth = self.point_depth(keys).squeeze(-1).float() if self.point_depth is not None else None
         return logits, est, log_depth, keys
@@ -242,17 +237,20 @@ class EgoSteerPolicy(nn.Module):
         r = (uv[:, 1] * rows).long().clamp(0, rows - 1)
         return r * cols + c
 
-    def point_estimate(self, logits: torch.Tensor) -> torch.Tensor:
+    def point_estimate(self, logits: torch.Tensor, keys: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 2) normalised point: the best cell refined by a soft-argmax over its 3x3 neighbourhood
-        (a plain soft-argmax would average two look-alike objects into the empty space between)."""
+        (a plain soft-argmax would average two look-alike objects into the empty space between), or,
+        with ``act_point.offset`` and the cells' tokens ``keys`` (B, n, D), by the best cell's offset."""
         rows, cols = self.point_grid
         best = logits.argmax(1)
+        if self.point_offset is not None and keys is not None:
+            off = self.point_offset(keys[torch.arange(keys.shape[0], device=keys.device), best]).float()
+            return self.cell_centres(best) + off * self._cell_size(off)
         r = torch.arange(rows, device=logits.device).repeat_interleave(cols)
         c = torch.arange(cols, device=logits.device).repeat(rows)
         near = ((r[None] - (best // cols)[:, None]).abs() <= 1) & ((c[None] - (best % cols)[:, None]).abs() <= 1)
         p = torch.softmax(logits.masked_fill(~near, float("-inf")), dim=1)
-        centres = torch.stack([(c.float() + 0.5) / cols, (r.float() + 0.5) / rows], dim=1)  # (n, 2)
-        return p @ centres
+        return p @ self.cell_centres(torch.arange(rows * cols, device=logits.device))
 
     def parameter_counts(self) -> dict[str, int]:
         n = lambda m: sum(p.numel() for p in m.parameters()) if m is not None else 0  # noqa: E731
