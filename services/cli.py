@@ -151,7 +151,7 @@ def demo(
     episodes: Annotated[Optional[str], typer.Option(help="comma-separated task:seed list (default: the demo's three; '' for none)")] = None,
     max_episode_s: Annotated[float, typer.Option(help="cut each episode after this many seconds")] = 15.0,
     rerun: Annotated[Optional[str], typer.Option(help="also write a Rerun recording (.rrd) of cameras, chunks and task state")] = None,
-    rtf: Annotated[Optional[float], typer.Option(help="simulator real-time factor in (0, 1]; below 1 the control loops tick on simulated time (default: 1 with 8+ cores, else 0.25)")] = None,
+    rtf: Annotated[Optional[float], typer.Option(help="simulator real-time factor in (0, 1], fixed; below 1 the control loops tick on simulated time (default: 1 with 8+ cores, else from 0.25 down to what the policy's measured latency needs)")] = None,
 ) -> None:
     """The README's main command: bring up the simulated stack, run instructed episodes, shut down."""
     from services.demo import DEMO_EPISODES, run_demo

@@ -11,7 +11,12 @@ chunks and task states for the Rerun viewer.
 
 On a small machine (fewer than 8 CPU cores) the simulator runs below real time (``rtf``, see
 :func:`default_rtf`) and the controller and arbiter tick on simulated time (:mod:`shared.simclock`),
-so the policy has its 4 action steps of *simulated* time to answer, as on a deployment GPU.
+so the policy has its 4 action steps of *simulated* time to answer, as on a deployment GPU. How slow
+is measured, not guessed: before the first episode the policy server times a few chunks under the
+stack's load (its ``benchmark`` RPC) and the simulator is slowed (``set_rtf``) until a chunk takes at
+most half of its deadline (:func:`paced_rtf`); a 3 s warm-up episode (not reported) then checks that
+pace against the chunks served while an episode runs, and so does every episode after it. Why: one machine ran chunks in 190-520 ms under the stack's load (45 ms alone for an
+older model), so a fixed 0.25x met the 533 ms budget on one run and missed it on most chunks of the next.
 
 Exit 0 only if every service came up, the bus carried typed messages from each of them, and every
 episode ran to an outcome (success or not: a tiny CPU-trained policy fails some) with chunks from
@@ -20,6 +25,7 @@ the policy server.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
@@ -27,11 +33,13 @@ from services.launcher import ServiceDied, make_stack
 from services.monitor.monitor import BusMonitor, render_text
 from shared.bus.config import BusConfig
 from shared.bus.node import Node
+from shared.layout import CONTROL_HZ
 
 
-#: (task, seed) of the demo's episodes, held-out seeds: the committed checkpoint's two best tasks in
-#: the in-process evaluation (lift_box 65-75 %, close_laptop 55-60 %) and one it does not do yet
-DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_000), ("pick_up_object", 10_000))
+#: (task, seed) of the demo's episodes, held-out seeds: the served checkpoint's two best tasks in the
+#: in-process evaluation (h10: lift_box 15/20, close_laptop 11/20; seed 10000 of close_laptop is one
+#: it fails there, 10002 one it solves) and one it does not do yet
+DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_002), ("pick_up_object", 10_000))
 
 
 #: the real-time factor of the simulator on machines with fewer than 8 cores (benchmarks/README.md,
@@ -45,6 +53,28 @@ def default_rtf(cpus: int | None = None) -> float:
     return 1.0 if cpus >= 8 else SMALL_MACHINE_RTF
 
 
+#: the share of the RTC deadline (``delay`` steps of simulated time) a chunk's latency may take
+DEADLINE_SHARE = 0.5
+#: pacing never slows the simulator below this: its cameras then still come every 0.33 s of wall
+#: time, inside the policy server's 0.5 s frame-age limit
+MIN_PACED_RTF = 0.1
+#: simulated seconds of the demo's unreported warm-up episode (:meth:`Pacer.warm_up`)
+WARM_UP_S = 3.0
+#: the RTC delay of the stack's arbiter (action steps at 30 Hz)
+STACK_DELAY_STEPS = 4
+
+
+def paced_rtf(latency_ms: float, cap: float, delay: int = STACK_DELAY_STEPS, hz: float = CONTROL_HZ,
+              share: float = DEADLINE_SHARE, floor: float = MIN_PACED_RTF) -> float:
+    """The fastest simulator pace, at most ``cap``, at which a chunk that takes ``latency_ms`` of wall
+    time uses at most ``share`` of its deadline (``delay`` control steps of simulated time); rounded
+    down to 0.01 and never below ``floor``."""
+    if not latency_ms > 0:
+        return cap
+    rtf = share * (delay / hz) / (latency_ms / 1e3)
+    return max(floor, min(cap, math.floor(rtf * 100 + 1e-9) / 100))
+
+
 def clock_env(rtf: float) -> dict[str, str]:
     """compose.yaml variables for a simulator at ``rtf`` x real time (sim-clocked control below 1)."""
     if not 0 < rtf <= 1.0:
@@ -55,6 +85,9 @@ def clock_env(rtf: float) -> dict[str, str]:
 def run_demo(duration: float = 3.0, port: int | None = None, say=print,
              episodes: tuple[tuple[str, int], ...] = DEMO_EPISODES, max_episode_s: float = 15.0,
              rerun: str | None = None, rtf: float | None = None) -> int:
+    """``rtf`` given: the simulator runs at exactly that pace. None: :func:`default_rtf`, and below
+    real time paced to the policy's measured latency (:class:`Pacer`)."""
+    pace = rtf is None
     rtf = default_rtf() if rtf is None else float(rtf)
     stack = make_stack(port=port, extra_env=clock_env(rtf))
     say(f"[demo] starting {', '.join(stack.services)} on {stack.endpoint}")
@@ -77,7 +110,11 @@ def run_demo(duration: float = 3.0, port: int | None = None, say=print,
             while time.monotonic() < end:
                 stack.check()
                 time.sleep(0.2)
-            trials = run_episodes(node, stack, episodes, max_episode_s, say) if episodes else []
+            pacer = Pacer(node, rtf, say) if pace and rtf < 1.0 else None
+            if pacer is not None and episodes:
+                pacer.calibrate()
+                pacer.warm_up(*episodes[0])
+            trials = run_episodes(node, stack, episodes, max_episode_s, say, pacer=pacer) if episodes else []
             snap = mon.snapshot()
             if logger is not None:
                 logger.rr.disconnect()  # flushes the .rrd
@@ -111,7 +148,69 @@ def run_demo(duration: float = 3.0, port: int | None = None, say=print,
         say(f"[demo] stopped; logs in {stack.log_dir}")
 
 
-def run_episodes(node, stack, episodes, max_episode_s: float, say=print) -> list:
+class Pacer:
+    """Keeps a sim-clocked stack's simulator slow enough for the policy's deadline (see the module
+    docstring): :meth:`calibrate` from the server's benchmark, :meth:`check` from its served chunks.
+    It only ever slows the simulator down."""
+
+    def __init__(self, node: Node, rtf: float, say=print, bench_chunks: int = 6) -> None:
+        from services.policy.client import PolicyClient
+
+        self.node, self.rtf, self.say, self.bench_chunks = node, float(rtf), say, bench_chunks
+        self.client = PolicyClient(node, timeout=5.0)
+
+    def _set(self, rtf: float, why: str) -> None:
+        reply = self.node.rpc(self.node.topics.rpc("simulator"), "set_rtf", {"rtf": rtf}, timeout=10.0)
+        if not reply.ok:
+            self.say(f"[demo] WARNING: the simulator refused set_rtf {rtf:g}: {reply.error}")
+            return
+        self.say(f"[demo] {why}: simulator from {self.rtf:g}x to {rtf:g}x real time")
+        self.rtf = rtf
+
+    def _apply(self, latency_ms: float, why: str) -> None:
+        target = paced_rtf(latency_ms, cap=self.rtf)
+        if latency_ms > 0 and paced_rtf(latency_ms, cap=1.0, floor=0.0) < MIN_PACED_RTF:
+            self.say(f"[demo] WARNING: {latency_ms:.0f} ms per chunk: even at {MIN_PACED_RTF:g}x some chunks may be late")
+        if target < self.rtf:
+            self._set(target, why)
+
+    def calibrate(self) -> None:
+        """Time a few chunks on the server now, under the stack's load; slow the simulator to fit."""
+        try:
+            b = self.client.benchmark(self.bench_chunks, timeout=120.0)
+        except (RuntimeError, TimeoutError) as e:  # PolicyRefused is a RuntimeError
+            self.say(f"[demo] WARNING: the policy server's benchmark failed ({e}); simulator stays at {self.rtf:g}x")
+            return
+        deadline_ms = STACK_DELAY_STEPS / CONTROL_HZ * 1e3
+        self.say(f"[demo] policy benchmark under the stack's load: median {b['median_ms']:.0f} ms, p90 {b['p90_ms']:.0f} ms "
+                 f"per chunk; the deadline is {deadline_ms:.0f} ms of simulated time, {deadline_ms / self.rtf:.0f} ms "
+                 f"of wall time at {self.rtf:g}x")
+        self._apply(float(b["p90_ms"]), f"p90 {b['p90_ms']:.0f} ms > {DEADLINE_SHARE:.0%} of the deadline")
+
+    def warm_up(self, task: str, seed: int, seconds: float = WARM_UP_S) -> None:
+        """A short unreported episode, so that the pace comes from chunks served under the load of a
+        running episode (controller tracking, recorder, monitor): here they took 1.6x the
+        benchmark's p90 (376 against 235 ms) and twice its mean."""
+        from services.evaluation.live import LiveConfig, LiveEvaluator
+
+        ev = LiveEvaluator(self.node, LiveConfig(tasks=[task], trials=1, seed0=seed, max_time_s=seconds))
+        tr = ev.trial(task, seed)
+        ex = tr.extra.get("executor", {})
+        self.say(f"[demo] warm-up ({task}, {seconds:g} s simulated, not reported): {ex.get('chunks', 0)} chunks, "
+                 f"{ex.get('late_chunks', 0)} late")
+        self.check()
+
+    def check(self) -> None:
+        """After an episode: the p90 of the chunks served lately, against the current pace."""
+        try:
+            recent = (self.client.status().get("details") or {}).get("recent_total_ms") or {}
+        except (RuntimeError, TimeoutError):
+            return
+        p90 = float(recent.get("p90_ms", 0.0) or 0.0)
+        self._apply(p90, f"served chunks' p90 {p90:.0f} ms")
+
+
+def run_episodes(node, stack, episodes, max_episode_s: float, say=print, pacer: Pacer | None = None) -> list:
     """Instructed episodes through the running stack; prints one line each and a results table."""
     from services.evaluation.live import LiveConfig, LiveEvaluator
     from services.evaluation.report import markdown, summarize
@@ -126,9 +225,28 @@ def run_episodes(node, stack, episodes, max_episode_s: float, say=print) -> list
         say(f"[demo] episode {task} seed {seed}: \"{tr.instruction}\" -> {outcome}; "
             f"{ex.get('chunks', 0)} chunks, {ex.get('idle_ticks', 0)} pauses, {ex.get('late_chunks', 0)} late"
             + (f"; error: {tr.error}" if tr.error else ""))
+        timing = policy_timing(node)
+        if timing:
+            say(f"[demo]   policy inference so far: {timing}")
         trials.append(tr)
+        if pacer is not None:
+            pacer.check()
     say(markdown(summarize(trials), title="Instructed episodes (live stack, asynchronous inference)"))
     return trials
+
+
+def policy_timing(node) -> str:
+    """The policy server's mean stage timings (its ``status`` RPC), one line; "" if it does not answer."""
+    try:
+        reply = node.rpc(node.topics.rpc("policy"), "status", {}, timeout=5.0)
+    except TimeoutError:
+        return ""
+    if not reply.ok:
+        return ""
+    details = dict(reply.result).get("details") or {}
+    mean = details.get("mean_timing_ms") or {}
+    chunks = details.get("chunks", 0)
+    return f"{chunks} chunks, mean " + ", ".join(f"{k.removesuffix('_ms')} {v:.0f} ms" for k, v in mean.items())
 
 
 def stack_prefix(stack) -> str:

@@ -13,6 +13,7 @@ bookkeeping of the real-time-chunking schedule (:func:`committed_prefix`).
 from __future__ import annotations
 
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
@@ -22,7 +23,8 @@ import numpy as np
 from shared.bus.node import Node
 from shared.layout import STATE_DIM, to_absolute
 from shared.schemas import ActionChunk
-from services.policy.protocol import INFER_METHOD, RESET_METHOD, SERVICE_NAME, InferenceRequest, RequestError
+from services.policy.protocol import (BENCHMARK_METHOD, INFER_METHOD, RESET_METHOD, SERVICE_NAME, InferenceRequest,
+                                     RequestError)
 
 
 class PolicyRefused(RuntimeError):
@@ -127,6 +129,28 @@ class PolicyClient:
         if not reply.ok:
             raise RuntimeError(reply.error)
         return reply.result
+
+    def benchmark(self, n: int = 5, timeout: float = 60.0, poll_s: float = 0.2) -> dict[str, Any]:
+        """Time ``n`` chunks on the server, under its current load (nothing is published or served).
+
+        Returns the server's result: ``median_ms``, ``p90_ms``, ``max_ms``, ``total_ms`` (each chunk).
+        Raises :class:`PolicyRefused` if the server refuses or the run fails, TimeoutError if it does
+        not finish within ``timeout`` seconds."""
+        reply = self.node.rpc(self._rpc_key, BENCHMARK_METHOD, {"n": n}, timeout=self.timeout)
+        if not reply.ok:
+            raise PolicyRefused("bad_request", reply.error)
+        if not reply.result.get("accepted"):
+            raise PolicyRefused(str(reply.result.get("cause", "")), str(reply.result.get("error", "")))
+        bench_id = reply.result["id"]
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            b = (self.status().get("details") or {}).get("benchmark") or {}
+            if b.get("id") == bench_id and b.get("state") == "done":
+                return b
+            if b.get("id") == bench_id and b.get("state") == "failed":
+                raise PolicyRefused(str(b.get("cause", "")), str(b.get("error", "")))
+            time.sleep(poll_s)
+        raise TimeoutError(f"the policy server's benchmark of {n} chunks did not finish within {timeout:.0f}s")
 
     def reset(self) -> None:
         self.node.rpc(self._rpc_key, RESET_METHOD, timeout=self.timeout)

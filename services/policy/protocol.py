@@ -29,6 +29,10 @@ PREFIX_MODES = ("rtc", "naive", "guided")
 SERVICE_NAME = "policy"
 INFER_METHOD = "infer"
 RESET_METHOD = "reset"
+#: ``benchmark {"n": chunks}``: time chunks on the server's worker (result in ``status``)
+BENCHMARK_METHOD = "benchmark"
+#: the most chunks one benchmark times
+MAX_BENCHMARK_CHUNKS = 32
 MAX_INSTRUCTION_CHARS = 2048
 
 #: Why a request or an input was refused; stable strings (they are status counters).

@@ -32,8 +32,8 @@ import torch
 from services.policy.model import InputError, LoadedCheckpoint, load_checkpoint
 from services.policy.model.preprocess import resize_image, scale_intrinsics
 from services.policy.model.flow import soft_mask_weights
-from services.policy.protocol import PREFIX_MODES, InferenceRequest, RequestError
-from shared.layout import STATE_DIM, WRIST_POS_DIMS, to_absolute, to_relative
+from services.policy.protocol import MAX_BENCHMARK_CHUNKS, PREFIX_MODES, InferenceRequest, RequestError
+from shared.layout import STATE_DIM, WRIST_POS_DIMS, state_vector, to_absolute, to_relative
 from shared.schemas import ActionChunk, StageTiming
 
 log = logging.getLogger("egosteer.policy")
@@ -93,6 +93,11 @@ class StateHistory:
         self.keep_steps = keep_steps
         self.states: dict[int, np.ndarray] = {}
         self.last_step = -1
+
+    def copy(self) -> "StateHistory":
+        other = StateHistory(self.keep_steps)
+        other.states, other.last_step = dict(self.states), self.last_step
+        return other
 
     def add(self, step: int, state: np.ndarray) -> None:
         if step < self.last_step:
@@ -154,6 +159,17 @@ def weights_digest(directory: str | Path) -> str | None:
 
 #: "guided" drops the previous plan from the target when the committed prefix is this far from it (m)
 GUIDE_TOLERANCE_M = 0.02
+
+#: served chunks in the rolling latency window of :meth:`PolicyRuntime.recent_latency`
+RECENT_CHUNKS = 32
+
+
+def neutral_state() -> np.ndarray:
+    """Both wrists 0.5 m in front of the camera, level, fingers open (a valid 48-D state)."""
+    tips = np.array([[0.03, 0.06, 0.08], [0.01, 0.0, 0.16], [0.0, 0.0, 0.17], [-0.01, 0.0, 0.16], [-0.03, 0.0, 0.14]])
+    left, right = np.eye(4), np.eye(4)
+    left[:3, 3], right[:3, 3] = (-0.15, 0.1, 0.5), (0.15, 0.1, 0.5)
+    return state_vector(left, tips, right, tips)
 
 
 class PolicyRuntime:
@@ -225,6 +241,7 @@ class PolicyRuntime:
         self.timing_sum: Counter[str] = Counter()
         self.last_timing: dict[str, float] = {}
         self._chunk_id = 0
+        self._recent_total_ms: deque[float] = deque(maxlen=RECENT_CHUNKS)
         self._lock = threading.Lock()
         self._infer_lock = threading.Lock()
         self._gen = torch.Generator(device=self.device).manual_seed(seed)
@@ -313,13 +330,15 @@ class PolicyRuntime:
             raise self.reject("no_instruction", "no valid instruction yet (publish one on policy/instruction)")
 
     # ------------------------------------------------------------------ inference
-    def _observation(self, req: InferenceRequest) -> tuple[dict[str, Any], np.ndarray, int]:
+    def _observation(self, req: InferenceRequest, record: bool = True) -> tuple[dict[str, Any], np.ndarray, int]:
+        """The model's sample for ``req``; ``record=False`` leaves the state history as it was."""
         now = self.clock()
         with self._lock:
             instruction = req.instruction if req.instruction is not None else self.instruction
-            self.states.add(req.step, req.state)
-            states, valid = self.states.sample(req.step, self.state_stride, len(self.history_offsets),
-                                               self.state_tolerance_steps)
+            history = self.states if record else self.states.copy()
+            history.add(req.step, req.state)
+            states, valid = history.sample(req.step, self.state_stride, len(self.history_offsets),
+                                           self.state_tolerance_steps)
             images, intr = {}, {}
             stamp = 0
             for cam in self.cameras:
@@ -353,11 +372,56 @@ class PolicyRuntime:
 
     def infer(self, req: InferenceRequest) -> ActionChunk:
         """One chunk for ``req``: preprocess, one backbone pass, ``num_steps`` denoising steps."""
+        return self._infer(req, record=True, generator=self._gen)
+
+    def benchmark(self, n: int = 5, instruction: str | None = None) -> dict[str, Any]:
+        """Time ``n`` chunks on the newest frames, as :meth:`infer` computes them, under whatever
+        load the machine has now. Nothing an episode sees changes: not the state history, the
+        noise stream, the chunk ids or the counters. Why: a sim-clocked stack slows its simulator
+        until the policy's 4-step deadline holds (``egosteer demo``), and needs this number first.
+
+        The state is the newest one a request carried, else a neutral pose (both wrists 0.5 m in
+        front of the camera): the compute does not depend on it. Raises :class:`RequestError` as
+        :meth:`infer` does (no frames yet, stale frames, no instruction)."""
+        if not 1 <= int(n) <= MAX_BENCHMARK_CHUNKS:
+            raise self.reject("bad_request", f"benchmark n must be in 1..{MAX_BENCHMARK_CHUNKS}, got {n!r}")
+        with self._lock:
+            last = self.states.last_step
+            state = self.states.states.get(last) if last >= 0 else None
+        if state is None:
+            state, last = neutral_state(), 0
+        delay = min(4, self.max_delay)
+        text = instruction if instruction is not None else (self.instruction or "benchmark the policy")
+        gen = torch.Generator(device=self.device).manual_seed(0)
+        totals = []
+        for i in range(int(n)):
+            req = InferenceRequest(robot_id=self.robot_id, step=last + i, state=state, delay=delay,
+                                   prefix=np.stack([state] * delay) if delay else np.zeros((0, STATE_DIM)),
+                                   instruction=text)
+            chunk = self._infer(req, record=False, generator=gen)
+            totals.append(float(chunk.timing.total_ms))
+        q = np.percentile(totals, [50, 90])
+        return {"n": len(totals), "median_ms": round(float(q[0]), 2), "p90_ms": round(float(q[1]), 2),
+                "max_ms": round(max(totals), 2), "total_ms": [round(t, 2) for t in totals]}
+
+    def recent_latency(self) -> dict[str, float | int]:
+        """p50 / p90 of the total time of the last :data:`RECENT_CHUNKS` served chunks (ms)."""
+        with self._lock:
+            return self._recent_latency_locked()
+
+    def _recent_latency_locked(self) -> dict[str, float | int]:
+        xs = list(self._recent_total_ms)
+        if not xs:
+            return {"n": 0}
+        q = np.percentile(xs, [50, 90])
+        return {"n": len(xs), "p50_ms": round(float(q[0]), 2), "p90_ms": round(float(q[1]), 2)}
+
+    def _infer(self, req: InferenceRequest, record: bool, generator: torch.Generator) -> ActionChunk:
         self.check_request(req)
         if req.point is not None and not self.config.act_point.enabled:
             raise self.reject("bad_request", "this checkpoint has no act point: a request's point cannot steer it")
         t0 = time.perf_counter()
-        sample, valid, stamp = self._observation(req)
+        sample, valid, stamp = self._observation(req, record=record)
         try:
             item = self.transform(sample)
         except InputError as e:
@@ -376,7 +440,7 @@ class PolicyRuntime:
             try:
                 out = self.model.sample_actions(
                     batch, prefix=prefix, delay=k if conditioned else 0, num_steps=self.num_steps,
-                    generator=self._gen, noise_scale=self.noise_scale,
+                    generator=generator, noise_scale=self.noise_scale,
                     point=None if req.point is None else torch.tensor([req.point], dtype=torch.float32),
                     guide=guide,
                 )
@@ -395,7 +459,7 @@ class PolicyRuntime:
         if not np.all(np.isfinite(rel)):
             self.rejects["inference_error"] += 1
             raise RequestError("inference_error", "non-finite actions")
-        if self.prefix_mode == "guided":
+        if self.prefix_mode == "guided" and record:
             self._plan = (req.step, to_absolute(state_t, rel), sample["instruction"])
         t2 = time.perf_counter()
         timing = {
@@ -404,12 +468,15 @@ class PolicyRuntime:
             "denoise_ms": out.timing_s["denoise"] * 1e3,
             "total_ms": (t2 - t0) * 1e3,
         }
-        with self._lock:
-            cid = self._chunk_id
-            self._chunk_id += 1
-            self.counts["chunks"] += 1
-            self.timing_sum.update(timing)
-            self.last_timing = timing
+        cid = 0  # a benchmark's chunk: never served, takes no chunk id
+        if record:
+            with self._lock:
+                cid = self._chunk_id
+                self._chunk_id += 1
+                self.counts["chunks"] += 1
+                self.timing_sum.update(timing)
+                self.last_timing = timing
+                self._recent_total_ms.append(timing["total_ms"])
         return ActionChunk(
             chunk_id=cid,
             start_step=req.step,
@@ -480,4 +547,5 @@ class PolicyRuntime:
                 },
                 "last_timing_ms": {k: round(v, 2) for k, v in self.last_timing.items()},
                 "mean_timing_ms": {k: round(v / n, 2) for k, v in self.timing_sum.items()},
+                "recent_total_ms": self._recent_latency_locked(),
             }

@@ -1,7 +1,9 @@
 """The policy server: a thin bus wrapper around :class:`~services.policy.runtime.PolicyRuntime`.
 
 Subscribes to ``sim/camera/<cam>/rgb`` for every camera of the checkpoint and to
-``policy/instruction`` (utf-8 text); serves ``rpc/policy`` with ``status``, ``infer`` and ``reset``;
+``policy/instruction`` (utf-8 text); serves ``rpc/policy`` with ``status``, ``infer``, ``reset`` and
+``benchmark`` (time ``n`` chunks on the worker under the current load; the result appears in the
+status as ``benchmark``);
 publishes :class:`~shared.schemas.ActionChunk` on ``policy/chunk``.
 
 Nothing slow ever runs in a Zenoh callback: frame callbacks copy and resize one frame, the
@@ -28,7 +30,8 @@ import numpy as np
 from shared.bus.node import Node
 from shared.schemas import ActionChunk, CameraFrameMeta
 from shared.service import RpcMethod, Service
-from services.policy.protocol import INFER_METHOD, RESET_METHOD, SERVICE_NAME, InferenceRequest, RequestError
+from services.policy.protocol import (BENCHMARK_METHOD, INFER_METHOD, MAX_BENCHMARK_CHUNKS, RESET_METHOD, SERVICE_NAME,
+                                     InferenceRequest, RequestError)
 
 
 class PolicyService(Service):
@@ -73,6 +76,9 @@ class PolicyService(Service):
         self._cv = threading.Condition()
         self._pending: InferenceRequest | None = None
         self._busy = False
+        self._bench_n = 0  # a benchmark the worker runs when no request waits
+        self._bench: dict[str, Any] = {"state": "none"}
+        self._bench_id = 0
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self.published = 0
@@ -133,19 +139,41 @@ class PolicyService(Service):
         self.runtime.reset()
         return {"reset": True}
 
+    def _on_benchmark(self, params: dict[str, Any]) -> dict[str, Any]:
+        """RPC ``benchmark {"n": chunks}``: queue a timing run on the worker (requests go first);
+        poll ``status`` for ``details.benchmark`` (``state`` queued / running / done / failed)."""
+        n = params.get("n", 5) if isinstance(params, dict) else 5
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_BENCHMARK_CHUNKS:
+            return {"accepted": False, "cause": "bad_request", "error": f"n must be an integer in 1..{MAX_BENCHMARK_CHUNKS}"}
+        with self._cv:
+            self._bench_id += 1
+            self._bench_n = n
+            self._bench = {"state": "queued", "id": self._bench_id, "n": n}
+            self._cv.notify()
+            return {"accepted": True, "id": self._bench_id}
+
     def rpc_methods(self) -> dict[str, RpcMethod]:
-        return {INFER_METHOD: self._on_infer, RESET_METHOD: self._on_reset}
+        return {INFER_METHOD: self._on_infer, RESET_METHOD: self._on_reset, BENCHMARK_METHOD: self._on_benchmark}
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:
         while True:
             with self._cv:
-                while self._pending is None and not self._stop.is_set():
+                while self._pending is None and not self._bench_n and not self._stop.is_set():
                     self._cv.wait(0.5)
                 if self._stop.is_set():
                     return
-                req, self._pending = self._pending, None
-                self._busy = True
+                if self._pending is None:
+                    n, self._bench_n = self._bench_n, 0
+                    bench_id = self._bench_id
+                    self._bench = {"state": "running", "id": bench_id, "n": n}
+                    self._busy = True
+                else:
+                    n, req, self._pending = 0, self._pending, None
+                    self._busy = True
+            if n:
+                self._run_benchmark(n, bench_id)
+                continue
             try:
                 chunk = self.runtime.infer(req)
                 self.published += 1  # before the put: a client that sees the chunk sees the count
@@ -158,6 +186,20 @@ class PolicyService(Service):
             finally:
                 with self._cv:
                     self._busy = False
+
+    def _run_benchmark(self, n: int, bench_id: int) -> None:
+        try:
+            result = {"state": "done", "id": bench_id, **self.runtime.benchmark(n)}
+            self.log.info("benchmark: %d chunks, median %.0f ms, p90 %.0f ms", n, result["median_ms"], result["p90_ms"])
+        except RequestError as e:
+            result = {"state": "failed", "id": bench_id, "n": n, "cause": e.cause, "error": str(e)}
+        except Exception as e:  # noqa: BLE001 - reported, never fatal to the server
+            self.log.exception("benchmark failed")
+            result = {"state": "failed", "id": bench_id, "n": n, "cause": "inference_error", "error": f"{type(e).__name__}: {e}"}
+        with self._cv:
+            self._busy = False
+            if self._bench.get("id") == bench_id:  # not replaced by a newer call meanwhile
+                self._bench = result
 
     def run(self, stop: threading.Event) -> None:
         self._worker = threading.Thread(target=self._work, name="policy-worker", daemon=True)
@@ -178,7 +220,8 @@ class PolicyService(Service):
     def status_details(self) -> dict[str, Any]:
         s = self.runtime.status()
         with self._cv:
-            s.update(published=self.published, busy=self._busy, pending=self._pending is not None)
+            s.update(published=self.published, busy=self._busy, pending=self._pending is not None,
+                     benchmark=dict(self._bench))
         return s
 
 

@@ -3,8 +3,8 @@
 Publishes (topics of ``shared.bus.topics``): joint state at 100 Hz, head and chest RGB and depth at
 30 Hz (raw frames, shared memory where the peers share a host), task state at 10 Hz and on every
 reset. Consumes joint commands (latest wins, applied at the next control step). The ``rpc/simulator``
-queryable serves ``reset``, ``tasks``, ``privileged``, ``observe``, ``pause``, ``resume``, ``step``
-and the runner's ``status`` (with the measured real-time factor).
+queryable serves ``reset``, ``tasks``, ``privileged``, ``observe``, ``pause``, ``resume``, ``step``,
+``set_rtf`` (the pace, while it runs) and the runner's ``status`` (with the measured real-time factor).
 
 All simulator access happens on the service's own loop thread (MuJoCo data and the GL context are
 not thread-safe); RPC handlers hand requests to that thread and wait for the answer.
@@ -29,6 +29,19 @@ from shared import schemas
 from shared.service import Service
 
 RPC_TIMEOUT_S = 20.0
+#: the range ``rtf`` and ``set_rtf`` accept (x real time)
+RTF_RANGE = (0.01, 10.0)
+
+
+def parse_rtf(value: Any) -> float:
+    """A real-time factor in :data:`RTF_RANGE`; ValueError with the range otherwise."""
+    try:
+        rtf = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"rtf must be a number, got {value!r}") from None
+    if not RTF_RANGE[0] <= rtf <= RTF_RANGE[1]:
+        raise ValueError(f"rtf must be in [{RTF_RANGE[0]:g}, {RTF_RANGE[1]:g}] x real time, got {value!r}")
+    return rtf
 
 
 def jsonable(x: Any) -> Any:
@@ -58,7 +71,7 @@ class SimulatorService(Service):
         self.state_period = 1.0 / float(state_hz)
         self.camera_period = 1.0 / float(camera_hz)
         self.task_period = 1.0 / float(task_hz)
-        self.realtime, self.target_rtf = bool(realtime), float(rtf)
+        self.realtime, self.target_rtf = bool(realtime), parse_rtf(rtf)
         self.paused = bool(paused)
         self._requests: queue.Queue[tuple[Callable[[], Any], Future]] = queue.Queue()
         self._cmd_lock = threading.Lock()
@@ -233,7 +246,8 @@ class SimulatorService(Service):
     # ------------------------------------------------------------------ rpc
     def rpc_methods(self) -> dict[str, Callable[[dict[str, Any]], dict[str, Any]]]:
         return {"reset": self.rpc_reset, "tasks": self.rpc_tasks, "privileged": self.rpc_privileged,
-                "observe": self.rpc_observe, "pause": self.rpc_pause, "resume": self.rpc_resume, "step": self.rpc_step}
+                "observe": self.rpc_observe, "pause": self.rpc_pause, "resume": self.rpc_resume, "step": self.rpc_step,
+                "set_rtf": self.rpc_set_rtf}
 
     def rpc_reset(self, params: dict[str, Any]) -> dict[str, Any]:
         """``{"task": name, "seed": int, "instruction_level": 1..3 (optional)}``; unknown names list the valid ones."""
@@ -257,6 +271,19 @@ class SimulatorService(Service):
 
     def rpc_observe(self, params: dict[str, Any]) -> dict[str, Any]:
         return self._on_loop(self._observation)
+
+    def rpc_set_rtf(self, params: dict[str, Any]) -> dict[str, Any]:
+        """``{"rtf": x}``: pace the physics at ``x`` times real time from the next step on. Why: a
+        stack whose control runs on simulated time slows the simulator until its slowest service (the
+        policy on a small CPU) keeps its deadlines in simulated seconds (``egosteer demo``)."""
+        rtf = parse_rtf(params.get("rtf"))
+        if not self.realtime:
+            raise ValueError("this simulator runs as fast as it can (realtime=false): it has no pace to set")
+
+        def apply() -> dict[str, Any]:
+            was, self.target_rtf = self.target_rtf, rtf
+            return {"rtf": rtf, "was": was, "sim_time": self.sim.time}
+        return self._on_loop(apply)
 
     def rpc_pause(self, params: dict[str, Any]) -> dict[str, Any]:
         def pause() -> dict[str, Any]:

@@ -293,3 +293,36 @@ def test_guided_mode_follows_the_previous_plan_after_the_committed_prefix(ckpt_d
     guided.set_instruction("pick up the cup")
     np.testing.assert_allclose(guided.infer(request(step=200)).actions, naive.infer(request(step=200)).actions,
                                atol=1e-6)
+
+
+def test_benchmark_leaves_the_episode_exactly_as_it_was(ckpt_dir):
+    """A benchmark between two requests changes nothing the robot gets: the second chunk (noise
+    drawn from the seeded stream, proprio history from the states) is bit-identical to a run
+    without it, and so are its id and the counters; only the timing comes back."""
+    runs = []
+    for with_benchmark in (False, True):
+        clock = FakeClock()
+        r = PolicyRuntime(ckpt_dir, robot_id="sim0", device="cpu", clock=clock, num_steps=3, noise_scale=1.0, seed=7)
+        r.fake_clock = clock
+        feed(r)
+        r.set_instruction("pick up the cup")
+        a = r.infer(request(step=0))
+        if with_benchmark:
+            b = r.benchmark(3)
+            assert b["n"] == 3 and 0 < b["median_ms"] <= b["p90_ms"] <= b["max_ms"]
+            with pytest.raises(RequestError, match="benchmark n"):
+                r.benchmark(0)
+        c = r.infer(request(step=8, delay=4, state=to_absolute(a.reference_state, a.actions)[7]))
+        runs.append((a, c, dict(r.counts), r.recent_latency()["n"]))
+    (a0, c0, counts0, n0), (a1, c1, counts1, n1) = runs
+    np.testing.assert_array_equal(c0.actions, c1.actions)
+    assert c0.chunk_id == c1.chunk_id == 1 and counts0 == counts1 and n0 == n1 == 2
+
+
+def test_benchmark_needs_what_infer_needs(rt):
+    with pytest.raises(RequestError) as e:
+        rt.benchmark(1)
+    assert e.value.cause == "missing_frames"
+    feed(rt)
+    b = rt.benchmark(1)  # no instruction yet, no state yet: a neutral pose and a stand-in text
+    assert b["n"] == 1 and b["total_ms"][0] > 0 and rt.counts["chunks"] == 0

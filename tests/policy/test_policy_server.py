@@ -193,6 +193,37 @@ def test_bus_callbacks_never_wait_for_inference(server, node):
     assert client.status()["rejects"].get("superseded", 0) == 1
 
 
+def test_benchmark_times_chunks_under_load_and_serves_nothing(server, node):
+    """``benchmark``: the latency a sim-clocked stack paces itself on; no chunk reaches the robot and
+    the episode's state history, chunk ids and counters stay as they were."""
+    client = PolicyClient(node, timeout=5.0)
+    with pytest.raises(PolicyRefused) as e:  # no frames yet: the run fails with infer's cause
+        client.benchmark(2, timeout=30)
+    assert e.value.cause == "missing_frames"
+    reply = node.rpc(node.topics.rpc("policy"), "benchmark", {"n": 0}, timeout=5)
+    assert reply.ok and reply.result["accepted"] is False and reply.result["cause"] == "bad_request"
+    with Streamer(node):
+        client.set_instruction("pick up the cup")
+        assert _wait(lambda: client.status()["details"]["instruction"] == "pick up the cup")
+        client.request(step=0, state=NEUTRAL_STATE)
+        first = client.wait_chunk(start_step=0, timeout=30)
+        assert first is not None
+        states_before = dict(server.runtime.states.states)
+        received = client.received
+        b = client.benchmark(3, timeout=60)
+        assert b["state"] == "done" and b["n"] == 3 and len(b["total_ms"]) == 3
+        assert 0 < b["median_ms"] <= b["p90_ms"] <= b["max_ms"] == max(b["total_ms"])
+        time.sleep(0.3)
+        assert client.received == received  # nothing was published
+        assert server.runtime.states.states.keys() == states_before.keys()
+        client.request(step=8, state=chunk_to_absolute(first)[7], delay=4, prefix=committed_prefix(first, 8, 4))
+        second = client.wait_chunk(start_step=8, timeout=30)
+        assert second is not None and second.chunk_id == first.chunk_id + 1
+    d = client.status()["details"]
+    assert d["published"] == 2 and d["chunks"] == 2 and d["benchmark"]["id"] >= 2
+    assert d["recent_total_ms"]["n"] == 2 and d["recent_total_ms"]["p90_ms"] > 0
+
+
 def test_server_process_refuses_a_bad_checkpoint_and_stops_on_sigterm(tmp_path, router, robot_id, ckpt_dir, node):
     bad = tmp_path / "bad"
     bad.mkdir()

@@ -133,3 +133,23 @@ def test_streams_resume_at_once_after_a_reset_rewinds_the_clock(node, sim_servic
     assert len(tasks) >= 3 and tasks[-1].sim_time < 1.5, [m.sim_time for m in got["task"]][-5:]
     assert len(got["state"]) > 30 and min(m.sim_time for m in got["state"]) < 0.5
     assert len(got["rgb"]) > 5 and min(got["rgb"]) < 0.5
+
+
+def test_set_rtf_changes_the_pace_while_it_runs(node, sim_service):
+    """``set_rtf``: what a sim-clocked stack uses to slow physics to its slowest service's pace."""
+    key = sim_service
+    states = []
+    node.subscribe(node.topics.joint_state, schemas.JointState, lambda m: states.append((time.monotonic(), m.sim_time)))
+    reply = node.rpc(key, "set_rtf", {"rtf": 0.2})
+    assert reply.ok and reply.result["rtf"] == 0.2 and reply.result["was"] == 1.0
+    for bad in (0.0, -1, "fast", None, 50):
+        r = node.rpc(key, "set_rtf", {"rtf": bad})
+        assert not r.ok and "rtf must be" in r.error, (bad, r)
+    assert node.rpc(key, "resume").ok
+    time.sleep(0.5)
+    states.clear()
+    time.sleep(2.0)
+    (w0, s0), (w1, s1) = states[0], states[-1]
+    assert (s1 - s0) / (w1 - w0) == pytest.approx(0.2, abs=0.05)  # simulated seconds per wall second
+    d = node.rpc(key, "status").result["details"]
+    assert d["target_rtf"] == 0.2 and d["real_time_factor"] == pytest.approx(0.2, abs=0.05)

@@ -34,6 +34,9 @@ def test_demo_runs_an_instructed_episode_to_its_outcome(repo_root, tmp_path):
         # a small machine: the simulator below real time and the control loops on simulated time, so
         # the policy meets its 4-step deadline (at real time on 2 cores every chunk was late)
         assert "controller and arbiter on simulated time" in out
+        # the pace comes from the policy's latency measured in this stack (benchmark, warm-up episode),
+        # not from a fixed guess: a fixed 0.25x had 10 of 13 chunks late on a slower CI machine
+        assert "[demo] policy benchmark under the stack's load" in out and "[demo] warm-up" in out
         assert late <= chunks // 10, line
     # the served policy lifts this box in process (benchmarks/README.md); through the stack it must
     # at least get well on the way

@@ -43,6 +43,20 @@ def test_clock_variables_slow_the_simulator_and_put_control_on_simulated_time(mo
         clock_env(0.0)
 
 
+def test_paced_rtf_gives_a_chunk_half_its_deadline_in_simulated_time():
+    """The demo's pace: a chunk taking L ms of wall time at pace r takes L*r ms of simulated time; it
+    must fit in half of the 4-step deadline (133 ms), never faster than the cap, never below 0.1x."""
+    from services.demo import MIN_PACED_RTF, paced_rtf
+
+    assert paced_rtf(100.0, cap=0.25) == 0.25  # fast enough already: the cap holds
+    r = paced_rtf(500.0, cap=0.25)
+    assert r == 0.13 and 500.0 * r <= 0.5 * 4 / 30 * 1e3  # 65 ms of simulated time <= 66.7
+    assert paced_rtf(333.0, cap=0.25) == 0.2
+    assert paced_rtf(5000.0, cap=0.25) == MIN_PACED_RTF == 0.1
+    assert paced_rtf(0.0, cap=0.25) == 0.25  # no measurement: unchanged
+    assert paced_rtf(50.0, cap=1.0) == 1.0
+
+
 def test_up_monitor_once_and_sigterm(repo_root, tmp_path):
     port = free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
