@@ -81,7 +81,7 @@ def test_up_monitor_once_and_sigterm(repo_root, tmp_path):
         rest = p.communicate(timeout=30)[0]
     assert p.returncode == 0, rest
     assert (tmp_path / "router.log").exists() and (tmp_path / "monitor.log").exists()
-    assert "monitor stopped" in (tmp_path / "monitor.log").read_text()
+    assert "monitor stopped" in (tmp_path / "monitor.log").read_text(), rest  # rest: did `up` have to kill it?
 
 
 def test_dead_service_stops_the_stack_with_a_clear_message(repo_root, tmp_path):
