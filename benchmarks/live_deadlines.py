@@ -7,7 +7,7 @@ reports per episode: outcome, chunks, late chunks (arrived after their first new
 pauses, and the wall time it took.
 
     .venv/bin/python benchmarks/live_deadlines.py --rtf 1 --rtf 0.5 --rtf 0.25
-    .venv/bin/python benchmarks/live_deadlines.py --episodes lift_box:10000,close_laptop:10002 --max-episode-s 12
+    .venv/bin/python benchmarks/live_deadlines.py --episodes lift_box:10000,close_laptop:10008 --max-episode-s 12
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def run(rtf: float, episodes: list[tuple[str, int]], max_episode_s: float, log_r
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rtf", type=float, action="append", help="simulator real-time factor (repeatable)")
-    ap.add_argument("--episodes", default="lift_box:10000,close_laptop:10002,pick_up_object:10000")
+    ap.add_argument("--episodes", default="lift_box:10000,close_laptop:10008,pick_up_object:10000")
     ap.add_argument("--max-episode-s", type=float, default=15.0)
     ap.add_argument("--logs", type=Path, default=Path("runs/bench-live"))
     a = ap.parse_args()

@@ -37,9 +37,10 @@ from shared.layout import CONTROL_HZ
 
 
 #: (task, seed) of the demo's episodes, held-out seeds: the served checkpoint's two best tasks in the
-#: in-process evaluation (h10: lift_box 15/20, close_laptop 11/20; seed 10000 of close_laptop is one
-#: it fails there, 10002 one it solves) and one it does not do yet
-DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_002), ("pick_up_object", 10_000))
+#: in-process evaluation (h10: lift_box 15/20, close_laptop 11/20; it fails close_laptop seed 10000
+#: there and solves 10008 in 4.9 s; through the stack here 10008 in 4.6 s, while 10002, solved in
+#: process, timed out at 15 %) and one it does not do yet
+DEMO_EPISODES: tuple[tuple[str, int], ...] = (("lift_box", 10_000), ("close_laptop", 10_008), ("pick_up_object", 10_000))
 
 
 #: the real-time factor of the simulator on machines with fewer than 8 cores (benchmarks/README.md,
