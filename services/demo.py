@@ -201,12 +201,12 @@ class Pacer:
                  f"{ex.get('late_chunks', 0)} late")
         self.check()
 
-    def check(self) -> None:
-        """After an episode: the p90 of the chunks served lately, against the current pace."""
-        try:
-            recent = (self.client.status().get("details") or {}).get("recent_total_ms") or {}
-        except (RuntimeError, TimeoutError):
-            return
+    def check(self, details: dict | None = None) -> None:
+        """After an episode: the p90 of the chunks served lately, against the current pace.
+        ``details``: the policy server's status details if the caller already has them."""
+        if details is None:
+            details = policy_details(self.node)
+        recent = details.get("recent_total_ms") or {}
         p90 = float(recent.get("p90_ms", 0.0) or 0.0)
         self._apply(p90, f"served chunks' p90 {p90:.0f} ms")
 
@@ -226,28 +226,29 @@ def run_episodes(node, stack, episodes, max_episode_s: float, say=print, pacer: 
         say(f"[demo] episode {task} seed {seed}: \"{tr.instruction}\" -> {outcome}; "
             f"{ex.get('chunks', 0)} chunks, {ex.get('idle_ticks', 0)} pauses, {ex.get('late_chunks', 0)} late"
             + (f"; error: {tr.error}" if tr.error else ""))
-        timing = policy_timing(node)
-        if timing:
-            say(f"[demo]   policy inference so far: {timing}")
+        details = policy_details(node)
+        if details.get("mean_timing_ms"):
+            say(f"[demo]   policy inference so far: {timing_line(details)}")
         trials.append(tr)
         if pacer is not None:
-            pacer.check()
+            pacer.check(details)
     say(markdown(summarize(trials), title="Instructed episodes (live stack, asynchronous inference)"))
     return trials
 
 
-def policy_timing(node) -> str:
-    """The policy server's mean stage timings (its ``status`` RPC), one line; "" if it does not answer."""
+def policy_details(node) -> dict:
+    """The policy server's status details (one ``status`` RPC); {} if it does not answer."""
     try:
         reply = node.rpc(node.topics.rpc("policy"), "status", {}, timeout=5.0)
     except TimeoutError:
-        return ""
-    if not reply.ok:
-        return ""
-    details = dict(reply.result).get("details") or {}
+        return {}
+    return dict(dict(reply.result).get("details") or {}) if reply.ok else {}
+
+
+def timing_line(details: dict) -> str:
+    """``N chunks, mean preprocess .. ms, backbone .. ms, ...`` from the server's status details."""
     mean = details.get("mean_timing_ms") or {}
-    chunks = details.get("chunks", 0)
-    return f"{chunks} chunks, mean " + ", ".join(f"{k.removesuffix('_ms')} {v:.0f} ms" for k, v in mean.items())
+    return f"{details.get('chunks', 0)} chunks, mean " + ", ".join(f"{k.removesuffix('_ms')} {v:.0f} ms" for k, v in mean.items())
 
 
 def stack_prefix(stack) -> str:
