@@ -139,9 +139,13 @@ def test_training_loss_teaches_the_pointer_and_conditions_on_the_label():
 
 def test_pointer_learns_which_square_the_instruction_names():
     """A red and a blue square on a dark image; the instruction names one. The pointer must read the
-    instruction (the query) as well as the image: picking the brighter token gets half of them."""
+    instruction (the query) as well as the image: picking the brighter token gets half of them.
+    A 2-frame history (one video group), one noise sample per chunk and a stop once it has learnt keep this under a minute: the
+    same model on 4 frames for a fixed 300 steps took 117 s here and over 300 s on CI."""
     cfg = _cfg(teacher_p=1.0)
     cfg.act_point.loss_weight = 1.0
+    cfg.inputs.history_frames = 2
+    cfg.flow.num_noise_samples = 1
     tf = default_transform(cfg)
     torch.manual_seed(0)
     model = build_model(cfg, seed=0).train()
@@ -174,6 +178,8 @@ def test_pointer_learns_which_square_the_instruction_names():
         out.loss.backward()
         opt.step()
         acc.append(out.metrics["act_point/acc"])
+        if len(acc) >= 50 and np.mean(acc[-30:]) > 0.95:
+            break
     assert np.mean(acc[:20]) < 0.7, "at the start the pointer cannot tell the squares apart"
     assert np.mean(acc[-30:]) > 0.9, f"pointer accuracy {np.mean(acc[-30:]):.2f}"
 
