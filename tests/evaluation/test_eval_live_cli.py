@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow]
+# the command's own subprocess deadline (300 s) must fire before the hang guard
+pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.timeout(420)]
 
 
 def _eval(repo_root, *args):

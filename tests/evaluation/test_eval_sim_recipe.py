@@ -8,7 +8,9 @@ import json
 
 import pytest
 
-pytestmark = pytest.mark.slow
+# five stages and a DAgger round: 165 s here, and CI machines have run the suite 1.6-2.5x slower than
+# this one, so the 300 s hang guard would cut a healthy run
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 
 def _small(st: dict) -> dict:

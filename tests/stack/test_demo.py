@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow]
+# the demo's own subprocess deadline (400 s) must fire before the suite's 300 s hang guard
+pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.timeout(480)]
 
 
 def test_demo_runs_an_instructed_episode_to_its_outcome(repo_root, tmp_path):

@@ -36,6 +36,7 @@ def _last_by_step(recs: list[dict]) -> dict[int, dict]:
     return {r["step"]: r for r in recs}  # a re-run step after resume overwrites the killed attempt's line
 
 
+@pytest.mark.timeout(600)  # two training subprocesses of up to 240 s each; 83 s here
 def test_resume_after_sigkill_is_bit_for_bit(tmp_path, shard_sets, vlm_dir):
     a_cfg = _config(tmp_path, "a", shard_sets, vlm_dir)
     b_cfg = _config(tmp_path, "b", shard_sets, vlm_dir)
