@@ -259,12 +259,14 @@ def _mount_subapps() -> None:
                 continue
             raise
         app.add_typer(mod.app, name=name)
-    from services.evaluation.cli import (ablate_rtc_command, dagger_round_command, eval_command, eval_merge_command,  # typer only at import; work imports lazily
+    from services.evaluation.cli import (ablate_rtc_command, dagger_round_command, eval_command, eval_compare_command,
+                                         eval_merge_command,  # typer only at import; work imports lazily
                                          eval_pointing_command, loop_command)
 
     if not any((c.name == "eval") for c in app.registered_commands):
         app.command("eval")(eval_command)
         app.command("eval-merge")(eval_merge_command)
+        app.command("eval-compare")(eval_compare_command)
         app.command("eval-pointing")(eval_pointing_command)
         app.command("loop")(loop_command)
         app.command("ablate-rtc")(ablate_rtc_command)

@@ -177,6 +177,41 @@ def eval_merge_command(
     console.print(f"wrote {md} and {js}")
 
 
+def eval_compare_command(
+    a: Annotated[Path, typer.Argument(help="the baseline: an `egosteer eval --out` or `eval-merge --out` directory")],
+    b: Annotated[Path, typer.Argument(help="the candidate, run on the same seeds")],
+    out: Annotated[Optional[Path], typer.Option(help="write compare.md and compare.json here")] = None,
+) -> None:
+    """Compare two evaluations trial by trial on the seeds both ran: each run's successes per task, the
+    trials only one solved and the sign test on that split (is B's gain more than the seeds' luck?).
+
+    Refused (exit 2) when the runs share no trial; a warning names each run setting (delay, resolution,
+    noise, blending) they did not share."""
+    import json
+
+    from rich.console import Console
+
+    from services.evaluation.compare import compare_dirs, compare_markdown
+    from services.evaluation.report import MergeError
+
+    console = Console(soft_wrap=True)
+    try:
+        result, differences = compare_dirs(a, b)
+    except MergeError as e:
+        console.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    for d in differences:
+        console.print(f"[yellow]warning:[/] the runs differ in {d}", highlight=False)
+    result["settings_differences"] = differences
+    md = compare_markdown(result)
+    console.print(md, highlight=False)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "compare.md").write_text(md)
+        (out / "compare.json").write_text(json.dumps(result, indent=1) + "\n")
+        console.print(f"wrote {out / 'compare.md'} and {out / 'compare.json'}")
+
+
 def eval_pointing_command(
     checkpoint: Annotated[Path, typer.Option(help="checkpoint directory")],
     data: Annotated[Path, typer.Option(help="a held-out `egosteer sim grounding` export (seeds the training export "

@@ -1,0 +1,137 @@
+"""Two evaluations of the same seeded trials, compared trial by trial.
+
+Every trial's initial state is fixed by its seed, so two checkpoints run on the same trials can be
+compared in pairs: the trials both solve say nothing about which is better, only the ones exactly
+one solves do. Their split is a sign test (exact McNemar): under "no difference" each discordant
+trial is a fair coin. At 10-20 trials per task a 6-point gap is often that coin, and this module says
+so before a refinement is called a gain (the issue's DAgger bar is +10 points on the same trials).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from services.evaluation.report import RUN_FILE, SHARD_FREE_KEYS, MergeError, Trial, read_shard
+
+#: run settings that make two evaluations different experiments rather than two checkpoints on one
+#: experiment (the weights are what a comparison is about, so they may differ)
+COMPARE_FREE_KEYS = (*SHARD_FREE_KEYS, "checkpoint_id", "weights_sha256")
+
+
+def sign_test_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact p of the discordant split ``only_a`` : ``only_b`` under a fair coin (1.0 when none)."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    k = min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+@dataclass(frozen=True)
+class PairedCounts:
+    """One task's (or all trials') paired outcomes: successes of each run and where they disagree."""
+
+    trials: int
+    a: int
+    b: int
+    both: int
+    only_a: int
+    only_b: int
+
+    @property
+    def delta_points(self) -> float:
+        """B's success rate minus A's, in percentage points."""
+        return 100.0 * (self.b - self.a) / self.trials if self.trials else float("nan")
+
+    @property
+    def p(self) -> float:
+        return sign_test_p(self.only_a, self.only_b)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"trials": self.trials, "a": self.a, "b": self.b, "both": self.both, "only_a": self.only_a,
+                "only_b": self.only_b, "delta_points": self.delta_points, "p": self.p}
+
+
+def _count(pairs: list[tuple[Trial, Trial]]) -> PairedCounts:
+    a = [x.success for x, _ in pairs]
+    b = [y.success for _, y in pairs]
+    return PairedCounts(len(pairs), sum(a), sum(b), sum(x and y for x, y in zip(a, b)),
+                        sum(x and not y for x, y in zip(a, b)), sum(y and not x for x, y in zip(a, b)))
+
+
+def _key(t: Trial) -> tuple:
+    return (t.task, t.seed, t.instruction_kind)
+
+
+def pair_trials(a: list[Trial], b: list[Trial]) -> tuple[list[tuple[Trial, Trial]], int, int]:
+    """The trials both runs hold (same task, seed and instruction kind), and how many only A or only B ran."""
+    index_b = {_key(t): t for t in b}
+    pairs = [(t, index_b[_key(t)]) for t in a if _key(t) in index_b]
+    return pairs, len(a) - len(pairs), len(b) - len(pairs)
+
+
+def compare_trials(a: list[Trial], b: list[Trial]) -> dict[str, Any]:
+    """Per-task and overall paired counts, the average-task-success gap and its sign test."""
+    pairs, only_in_a, only_in_b = pair_trials(a, b)
+    if not pairs:
+        raise MergeError("the two evaluations share no trial (task, seed, instruction kind): nothing to compare")
+    by_task: dict[str, list[tuple[Trial, Trial]]] = defaultdict(list)
+    for p in pairs:
+        by_task[p[0].task].append(p)
+    tasks = {name: {"category": ps[0][0].category, **_count(ps).as_dict()} for name, ps in sorted(by_task.items())}
+    rate = lambda key: sum(t[key] / t["trials"] for t in tasks.values()) / len(tasks)  # noqa: E731
+    return {
+        "tasks": tasks,
+        "overall": _count(pairs).as_dict(),
+        # the issue's measure: the mean over tasks of the success rate, each task weighted alike
+        "average_task_success": {"a": rate("a"), "b": rate("b"), "delta_points": 100 * (rate("b") - rate("a"))},
+        "unpaired": {"only_in_a": only_in_a, "only_in_b": only_in_b},
+    }
+
+
+def settings_differences(run_a: dict[str, Any] | None, run_b: dict[str, Any] | None) -> list[str]:
+    """The run settings (delay, resolution, noise, blending, ...) the two evaluations did not share."""
+    if run_a is None or run_b is None:
+        return [f"a run without {RUN_FILE}: its settings were not checked"]
+    keys = sorted(k for k in set(run_a) | set(run_b) if k not in COMPARE_FREE_KEYS and run_a.get(k) != run_b.get(k))
+    return [f"{k}: {run_a.get(k)!r} vs {run_b.get(k)!r}" for k in keys]
+
+
+def compare_dirs(a: Path, b: Path) -> tuple[dict[str, Any], list[str]]:
+    """:func:`compare_trials` on two ``egosteer eval --out`` (or ``eval-merge --out``) directories, and
+    the settings they differ in."""
+    trials_a, run_a = read_shard(a)
+    trials_b, run_b = read_shard(b)
+    result = compare_trials(trials_a, trials_b)
+    result["a"], result["b"] = str(a), str(b)
+    result["checkpoints"] = {"a": (run_a or {}).get("checkpoint"), "b": (run_b or {}).get("checkpoint")}
+    return result, settings_differences(run_a, run_b)
+
+
+def _p(x: float) -> str:
+    return f"{x:.3f}" if x >= 0.001 else "<0.001"
+
+
+def compare_markdown(result: dict[str, Any]) -> str:
+    """The comparison as a table: each run's successes, the discordant split and its p per task."""
+    lines = [f"### A = {result.get('a', 'A')}, B = {result.get('b', 'B')}", "",
+             "| task | category | trials | A | B | both | only A | only B | B - A (points) | p (sign test) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in result["tasks"].items():
+        lines.append(f"| `{name}` | {r['category']} | {r['trials']} | {r['a']} | {r['b']} | {r['both']} | {r['only_a']} | "
+                     f"{r['only_b']} | {r['delta_points']:+.0f} | {_p(r['p'])} |")
+    o, avg = result["overall"], result["average_task_success"]
+    lines.append(f"| all | | {o['trials']} | {o['a']} | {o['b']} | {o['both']} | {o['only_a']} | {o['only_b']} | "
+                 f"{o['delta_points']:+.1f} | {_p(o['p'])} |")
+    lines += ["", f"Average task success: A {100 * avg['a']:.1f} %, B {100 * avg['b']:.1f} % "
+              f"(**{avg['delta_points']:+.1f} points**); the {o['only_a'] + o['only_b']} trials only one solved split "
+              f"{o['only_a']} : {o['only_b']}, p = {_p(o['p'])} under no difference."]
+    un = result["unpaired"]
+    if un["only_in_a"] or un["only_in_b"]:
+        lines.append(f"Not compared: {un['only_in_a']} trials only A ran, {un['only_in_b']} only B ran.")
+    return "\n".join(lines) + "\n"
