@@ -37,6 +37,7 @@ class LoopConfig:
 
 
 def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = print) -> dict[str, Any]:
+    from services.evaluation.compare import compare_trials
     from services.evaluation.dagger import dagger_round
     from services.evaluation.evaluate import EvalConfig, Evaluator, check_tasks
     from services.teleop.collect import collect
@@ -59,7 +60,7 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
                                steps=cfg.posttrain_steps, batch_size=cfg.batch_size, overrides=cfg.train_overrides))
     timings["posttrain_s"] = time.perf_counter() - t
 
-    def evaluate(ck: Path, name: str) -> dict[str, Any]:
+    def evaluate(ck: Path, name: str) -> tuple[list, dict[str, Any]]:
         te = time.perf_counter()
         ev = Evaluator(ck, EvalConfig(tasks=cfg.tasks, trials=cfg.trials, seed0=cfg.eval_seed0,
                                       latency_steps=cfg.latency_steps, image_size=cfg.image_size))
@@ -67,10 +68,10 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
         write(out / name, trials, summary, title=f"{name} ({ck})")
         timings[f"{name}_s"] = time.perf_counter() - te
         say(markdown(summary, title=name))
-        return summary
+        return trials, summary
 
     say("[loop] 3/6 evaluating the post-trained policy")
-    before = evaluate(post.checkpoint, "eval_posttrain")
+    before_trials, before = evaluate(post.checkpoint, "eval_posttrain")
 
     t = time.perf_counter()
     say(f"[loop] 4/6 DAgger round: {cfg.dagger_attempts} policy attempts per task with a watching operator")
@@ -89,7 +90,8 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
     timings["dagger_train_s"] = time.perf_counter() - t
 
     say("[loop] 6/6 evaluating the refined policy on the same seeds")
-    after = evaluate(refined.checkpoint, "eval_dagger")
+    after_trials, after = evaluate(refined.checkpoint, "eval_dagger")
+    paired = compare_trials(before_trials, after_trials)["overall"]  # the same seeds: which trials changed
     timings["total_s"] = time.perf_counter() - t0
     result = {
         "config": asdict(cfg), "timings": timings, "demos": demos.by_task(),
@@ -97,10 +99,12 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
         "posttrain_checkpoint": str(post.checkpoint), "dagger_checkpoint": str(refined.checkpoint),
         "success_before": before["average_task_success"], "success_after": after["average_task_success"],
         "gain_points": 100 * (after["average_task_success"] - before["average_task_success"]),
+        "paired": {"only_before": paired["only_a"], "only_after": paired["only_b"], "p": paired["p"]},
     }
     (out / "loop.json").write_text(json.dumps(result, indent=1, default=str))
     say(f"[loop] average success {before['average_task_success']:.0%} -> {after['average_task_success']:.0%} "
-        f"({result['gain_points']:+.0f} points); total {timings['total_s'] / 60:.1f} min; {out / 'loop.json'}")
+        f"({result['gain_points']:+.0f} points; trials only one solved {paired['only_a']} : {paired['only_b']}, "
+        f"sign test p = {paired['p']:.3f}); total {timings['total_s'] / 60:.1f} min; {out / 'loop.json'}")
     return result
 
 
