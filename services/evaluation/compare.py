@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.evaluation.report import RUN_FILE, SHARD_FREE_KEYS, MergeError, Trial, read_shard
+from services.evaluation.report import (RUN_FILE, SHARD_FREE_KEYS, MergeError, Trial, read_shard, run_differences,
+                                        summarize, trial_key)
 
 #: run settings that make two evaluations different experiments rather than two checkpoints on one
 #: experiment (the weights are what a comparison is about, so they may differ)
@@ -32,46 +32,21 @@ def sign_test_p(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
-@dataclass(frozen=True)
-class PairedCounts:
-    """One task's (or all trials') paired outcomes: successes of each run and where they disagree."""
-
-    trials: int
-    a: int
-    b: int
-    both: int
-    only_a: int
-    only_b: int
-
-    @property
-    def delta_points(self) -> float:
-        """B's success rate minus A's, in percentage points."""
-        return 100.0 * (self.b - self.a) / self.trials if self.trials else float("nan")
-
-    @property
-    def p(self) -> float:
-        return sign_test_p(self.only_a, self.only_b)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"trials": self.trials, "a": self.a, "b": self.b, "both": self.both, "only_a": self.only_a,
-                "only_b": self.only_b, "delta_points": self.delta_points, "p": self.p}
-
-
-def _count(pairs: list[tuple[Trial, Trial]]) -> PairedCounts:
-    a = [x.success for x, _ in pairs]
-    b = [y.success for _, y in pairs]
-    return PairedCounts(len(pairs), sum(a), sum(b), sum(x and y for x, y in zip(a, b)),
-                        sum(x and not y for x, y in zip(a, b)), sum(y and not x for x, y in zip(a, b)))
-
-
-def _key(t: Trial) -> tuple:
-    return (t.task, t.seed, t.instruction_kind)
+def paired_counts(pairs: list[tuple[Trial, Trial]]) -> dict[str, Any]:
+    """Paired outcomes of one task (or of all trials): each run's successes, where they agree and
+    disagree, B's gain in points and the sign test on the disagreement."""
+    a = sum(x.success for x, _ in pairs)
+    b = sum(y.success for _, y in pairs)
+    both = sum(x.success and y.success for x, y in pairs)
+    only_a, only_b = a - both, b - both
+    return {"trials": len(pairs), "a": a, "b": b, "both": both, "only_a": only_a, "only_b": only_b,
+            "delta_points": 100.0 * (b - a) / len(pairs) if pairs else float("nan"), "p": sign_test_p(only_a, only_b)}
 
 
 def pair_trials(a: list[Trial], b: list[Trial]) -> tuple[list[tuple[Trial, Trial]], int, int]:
     """The trials both runs hold (same task, seed and instruction kind), and how many only A or only B ran."""
-    index_b = {_key(t): t for t in b}
-    pairs = [(t, index_b[_key(t)]) for t in a if _key(t) in index_b]
+    index_b = {trial_key(t): t for t in b}
+    pairs = [(t, index_b[trial_key(t)]) for t in a if trial_key(t) in index_b]
     return pairs, len(a) - len(pairs), len(b) - len(pairs)
 
 
@@ -83,13 +58,14 @@ def compare_trials(a: list[Trial], b: list[Trial]) -> dict[str, Any]:
     by_task: dict[str, list[tuple[Trial, Trial]]] = defaultdict(list)
     for p in pairs:
         by_task[p[0].task].append(p)
-    tasks = {name: {"category": ps[0][0].category, **_count(ps).as_dict()} for name, ps in sorted(by_task.items())}
-    rate = lambda key: sum(t[key] / t["trials"] for t in tasks.values()) / len(tasks)  # noqa: E731
+    tasks = {name: {"category": ps[0][0].category, **paired_counts(ps)} for name, ps in sorted(by_task.items())}
+    # the results table's measure (the mean over tasks of the success rate), on the paired trials only
+    avg_a = summarize([x for x, _ in pairs])["average_task_success"]
+    avg_b = summarize([y for _, y in pairs])["average_task_success"]
     return {
         "tasks": tasks,
-        "overall": _count(pairs).as_dict(),
-        # the issue's measure: the mean over tasks of the success rate, each task weighted alike
-        "average_task_success": {"a": rate("a"), "b": rate("b"), "delta_points": 100 * (rate("b") - rate("a"))},
+        "overall": paired_counts(pairs),
+        "average_task_success": {"a": avg_a, "b": avg_b, "delta_points": 100 * (avg_b - avg_a)},
         "unpaired": {"only_in_a": only_in_a, "only_in_b": only_in_b},
     }
 
@@ -98,8 +74,7 @@ def settings_differences(run_a: dict[str, Any] | None, run_b: dict[str, Any] | N
     """The run settings (delay, resolution, noise, blending, ...) the two evaluations did not share."""
     if run_a is None or run_b is None:
         return [f"a run without {RUN_FILE}: its settings were not checked"]
-    keys = sorted(k for k in set(run_a) | set(run_b) if k not in COMPARE_FREE_KEYS and run_a.get(k) != run_b.get(k))
-    return [f"{k}: {run_a.get(k)!r} vs {run_b.get(k)!r}" for k in keys]
+    return [f"{k}: {run_a.get(k)!r} vs {run_b.get(k)!r}" for k in run_differences(run_a, run_b, COMPARE_FREE_KEYS)]
 
 
 def compare_dirs(a: Path, b: Path) -> tuple[dict[str, Any], list[str]]:

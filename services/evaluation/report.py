@@ -193,6 +193,16 @@ def read_shard(directory: Path) -> tuple[list[Trial], dict[str, Any] | None]:
     return trials, (json.loads(run_path.read_text()) if run_path.is_file() else None)
 
 
+def trial_key(t: Trial) -> tuple:
+    """What makes two trial records the same trial: its initial state (task, seed) and instruction kind."""
+    return (t.task, t.seed, t.instruction_kind)
+
+
+def run_differences(a: dict[str, Any], b: dict[str, Any], free: tuple[str, ...] = SHARD_FREE_KEYS) -> list[str]:
+    """The settings (keys) of two ``run.json`` records that differ, outside ``free``."""
+    return sorted(k for k in set(a) | set(b) if k not in free and a.get(k) != b.get(k))
+
+
 def _outcome(t: Trial) -> tuple:
     return (t.success, t.reason, round(t.progress, 6), t.right_object)
 
@@ -209,7 +219,7 @@ def merge_shards(shards: list[tuple[Path, list[Trial], dict[str, Any] | None]]) 
     if runs:
         ref_dir, ref = runs[0]
         for d, r in runs[1:]:
-            diff = sorted(k for k in set(ref) | set(r) if k not in SHARD_FREE_KEYS and ref.get(k) != r.get(k))
+            diff = run_differences(ref, r)
             if diff:
                 raise MergeError(f"{d} was not run like {ref_dir}: "
                                  + "; ".join(f"{k} {r.get(k)!r} vs {ref.get(k)!r}" for k in diff))
@@ -218,7 +228,7 @@ def merge_shards(shards: list[tuple[Path, list[Trial], dict[str, Any] | None]]) 
     twice: list[str] = []
     for d, trials, _ in shards:
         for t in trials:
-            key = (t.task, t.seed, t.instruction_kind)
+            key = trial_key(t)
             if key in seen:
                 d0, t0 = seen[key]
                 if _outcome(t0) != _outcome(t):
