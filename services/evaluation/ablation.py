@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from services.evaluation.evaluate import DEPLOY_DELAY, EvalConfig, Evaluator
+from services.evaluation.evaluate import DEPLOY_DELAY, EvalConfig
+from services.evaluation.parallel import evaluate
 from services.evaluation.report import Trial, write
 
 
@@ -30,15 +31,15 @@ class Variant:
 def run_ablation(variants: list[Variant], tasks: list[str], trials: int, out: Path, *, seed0: int = 10_000,
                  latency_steps: int = DEPLOY_DELAY, image_size: tuple[int, int] = (96, 72),
                  progress: Callable[[str, Trial], None] | None = None, max_time_s: float | None = None,
-                 noise_scale: float | None = None) -> dict[str, Any]:
+                 noise_scale: float | None = None, workers: int = 1) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     out.mkdir(parents=True, exist_ok=True)
     for v in variants:
         cfg = EvalConfig(tasks=tasks, trials=trials, seed0=seed0, latency_steps=latency_steps, image_size=image_size,
                          prefix_mode=v.prefix_mode, max_time_s=max_time_s, blend_steps=v.blend_steps,
                          noise_scale=noise_scale)
-        ev = Evaluator(v.checkpoint, cfg)
-        res, summary = ev.run(progress=(lambda tr, n=v.name: progress(n, tr)) if progress else None)
+        res, summary = evaluate(v.checkpoint, cfg, workers,
+                                progress=(lambda tr, n=v.name: progress(n, tr)) if progress else None)
         write(out / v.name, res, summary, title=f"{v.name}: {v.checkpoint} ({v.prefix_mode})")
         rows[v.name] = {"checkpoint": str(v.checkpoint), "prefix_mode": v.prefix_mode, "blend_steps": v.blend_steps,
                         "average_task_success": summary["average_task_success"], **(summary["execution"] or {})}

@@ -44,6 +44,8 @@ def eval_command(
     connect: Annotated[Optional[str], typer.Option("--connect", help="with --live: the stack's router endpoint "
                                                                      "(default: EGOSTEER_ZENOH_CONNECT or tcp/127.0.0.1:7447)")] = None,
     robot_id: Annotated[Optional[str], typer.Option("--robot-id", help="with --live: the robot's topic namespace")] = None,
+    workers: Annotated[int, typer.Option(help="in-process trials in this many worker processes (one core each; 0: one per "
+                                              "core); the results do not depend on it")] = 1,
 ) -> None:
     """Evaluate a checkpoint in simulation: in one process, faster than real time, or with ``--live``
     through the running stack.
@@ -54,7 +56,8 @@ def eval_command(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator
+    from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator, check_checkpoint, check_tasks
+    from services.evaluation.parallel import default_workers, evaluate
     from services.evaluation.paraphrase import unseen_paraphrase
     from services.evaluation.report import markdown, trial_line, write
 
@@ -65,9 +68,17 @@ def eval_command(
     if condition_steps is not None and (condition_steps < 0 or prefix_mode != "rtc"):
         typer.echo("error: --condition-steps needs --prefix-mode rtc and N >= 0", err=True)
         raise typer.Exit(2)
+    if workers < 0:
+        typer.echo("error: --workers must be >= 0", err=True)
+        raise typer.Exit(2)
+    workers = workers or default_workers()
     console = Console()
     node = None
+    ev = None
     if live:
+        if workers > 1:
+            typer.echo("error: --workers is an in-process option (a live evaluation runs the stack's own robot)", err=True)
+            raise typer.Exit(2)
         if videos or unseen_paraphrases or oracle_point:
             typer.echo("error: --videos, --unseen-paraphrases and --oracle-point are in-process options (record the live stack with "
                        "`egosteer monitor --rerun FILE.rrd`)", err=True)
@@ -86,7 +97,11 @@ def eval_command(
                          noise_scale=noise_scale, max_time_s=max_time_s, blend_steps=blend_steps,
                          paraphrase=unseen_paraphrase if unseen_paraphrases else None, oracle_point=oracle_point)
         try:
-            ev = Evaluator(checkpoint, cfg)
+            if workers > 1:  # the workers build their own evaluators; refuse here what can be refused cheaply
+                check_tasks(cfg.tasks)
+                check_checkpoint(checkpoint, cfg.latency_steps, cfg.prefix_mode)
+            else:
+                ev = Evaluator(checkpoint, cfg)
         except EvalError as e:
             console.print(f"[red]error:[/] {e}")
             raise typer.Exit(2)
@@ -96,7 +111,7 @@ def eval_command(
                   {"latency_steps": latency_steps, "image_size": [width, height], "prefix_mode": prefix_mode,
                    "condition_steps": condition_steps, "keep_steps": keep_steps,
                    "noise_scale": noise_scale, "blend_steps": blend_steps, "unseen_paraphrases": unseen_paraphrases,
-                   "oracle_point": oracle_point}))
+                   "oracle_point": oracle_point, "workers": workers}))
     log = out / "trials.jsonl"
     log.write_text("")
     total = len(names) * trials
@@ -116,7 +131,13 @@ def eval_command(
                 console.print(f"[{done['n']}/{total}] {line} in {tr.wall_s:.1f} s wall", highlight=False)
 
         try:
-            results, summary = ev.run(progress=tick)
+            if ev is not None:
+                results, summary = ev.run(progress=tick)
+            else:
+                results, summary = evaluate(checkpoint, cfg, workers, progress=tick)
+        except EvalError as e:
+            console.print(f"[red]error:[/] {e}")
+            raise typer.Exit(2)
         finally:
             if node is not None:
                 node.close()
@@ -299,15 +320,18 @@ def loop_command(
     posttrain_steps: Annotated[int, typer.Option(help="post-training optimizer steps")] = 3000,
     dagger_steps: Annotated[int, typer.Option(help="refinement optimizer steps")] = 1000,
     batch_size: Annotated[int, typer.Option()] = 16,
+    workers: Annotated[int, typer.Option(help="evaluation trials in this many worker processes (0: one per core)")] = 1,
 ) -> None:
     """collect -> post-train -> evaluate -> DAgger round -> refine -> evaluate, in one command."""
     from services.evaluation.evaluate import EvalError
     from services.evaluation.loop import LoopConfig, run_loop
+    from services.evaluation.parallel import default_workers
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
     try:
         run_loop(LoopConfig(tasks=names, demos=demos, trials=trials, dagger_attempts=dagger_attempts,
-                            posttrain_steps=posttrain_steps, dagger_steps=dagger_steps, batch_size=batch_size), out)
+                            posttrain_steps=posttrain_steps, dagger_steps=dagger_steps, batch_size=batch_size,
+                            eval_workers=workers or default_workers()), out)
     except EvalError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
@@ -326,12 +350,14 @@ def ablate_rtc_command(
     blend_steps: Annotated[list[int], typer.Option(help="executor seam cross-fade; repeat (--blend-steps 0 --blend-steps 8) "
                                                         "to run every arm at each")] = [0],  # noqa: B006 - typer needs a literal
     noise_scale: Annotated[Optional[float], typer.Option(help="initial-noise scale in [0, 1] (default: the checkpoint's)")] = None,
+    workers: Annotated[int, typer.Option(help="evaluation trials in this many worker processes (0: one per core)")] = 1,
 ) -> None:
     """RTC on vs off at the deployment delay: success, execution pauses, chunk-seam vs inside-chunk jerk."""
     from rich.console import Console
 
     from services.evaluation.ablation import Variant, markdown, run_ablation
     from services.evaluation.evaluate import EvalError
+    from services.evaluation.parallel import default_workers
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
     console = Console()
@@ -340,7 +366,7 @@ def ablate_rtc_command(
     try:
         res = run_ablation(variants, names, trials, out, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                            progress=lambda v, tr: console.print(f"{v}: {tr.task} seed {tr.seed}: {tr.reason}"),
-                           noise_scale=noise_scale)
+                           noise_scale=noise_scale, workers=workers or default_workers())
     except EvalError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)

@@ -32,6 +32,7 @@ class LoopConfig:
     dagger_seed0: int = 20_000
     dagger_weight: float = 5.0
     latency_steps: int = 4
+    eval_workers: int = 1  # evaluation trials in this many processes (services/evaluation/parallel.py)
     train_overrides: dict[str, Any] = field(default_factory=lambda: dict(TINY_CPU_OVERRIDES))
     dagger_overrides: dict[str, Any] = field(default_factory=lambda: dict(TINY_CPU_DAGGER_OVERRIDES))
 
@@ -39,7 +40,8 @@ class LoopConfig:
 def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = print) -> dict[str, Any]:
     from services.evaluation.compare import compare_trials
     from services.evaluation.dagger import dagger_round
-    from services.evaluation.evaluate import EvalConfig, Evaluator, check_tasks
+    from services.evaluation.evaluate import EvalConfig, check_tasks
+    from services.evaluation.parallel import evaluate as run_eval
     from services.teleop.collect import collect
     from services.trainer import recipe_config, train
 
@@ -62,9 +64,9 @@ def run_loop(cfg: LoopConfig, out: Path | str, say: Callable[[str], None] = prin
 
     def evaluate(ck: Path, name: str) -> tuple[list, dict[str, Any]]:
         te = time.perf_counter()
-        ev = Evaluator(ck, EvalConfig(tasks=cfg.tasks, trials=cfg.trials, seed0=cfg.eval_seed0,
-                                      latency_steps=cfg.latency_steps, image_size=cfg.image_size))
-        trials, summary = ev.run()
+        trials, summary = run_eval(ck, EvalConfig(tasks=cfg.tasks, trials=cfg.trials, seed0=cfg.eval_seed0,
+                                                  latency_steps=cfg.latency_steps, image_size=cfg.image_size),
+                                   workers=cfg.eval_workers)
         write(out / name, trials, summary, title=f"{name} ({ck})")
         timings[f"{name}_s"] = time.perf_counter() - te
         say(markdown(summary, title=name))

@@ -150,7 +150,9 @@ def write(out_dir: Path, trials: list[Trial], summary: dict[str, Any], title: st
 # ---- shards of one evaluation (several processes or machines, each a slice of the tasks or seeds) ----
 
 RUN_FILE = "run.json"
-SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint", "shards")  # what may differ between shards of one evaluation
+#: what may differ between shards of one evaluation (``workers``: how many processes ran it, which does
+#: not change a result; services/evaluation/parallel.py)
+SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint", "shards", "workers")
 
 
 class MergeError(ValueError):
