@@ -392,6 +392,8 @@ def dagger_round_command(
                                                "sweep (use the demonstrations')")] = "hover",
     keep_failed_segments: Annotated[bool, typer.Option(help="also write corrections that ran to the end of an "
                                                            "attempt that still failed")] = False,
+    workers: Annotated[int, typer.Option(help="attempts in this many worker processes, each on a range of the seeds "
+                                              "(0: one per core)")] = 1,
 ) -> None:
     """One DAgger collection round: the policy drives, the scripted operator watches and takes over when
     the attempt stalls, corrects, and hands back; only the intervention segments are written (not the
@@ -408,6 +410,7 @@ def dagger_round_command(
 
     from services.evaluation.dagger import dagger_round
     from services.evaluation.evaluate import EvalError
+    from services.evaluation.parallel import default_workers
     from services.teleop.scripted.operator import InterventionPlan
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
@@ -424,12 +427,13 @@ def dagger_round_command(
     try:
         s = dagger_round(checkpoint, names, attempts, out, seed0=seed0, plan=plan, latency_steps=latency_steps,
                          image_size=(width, height), noise_scale=noise_scale, on_attempt=said, approach=approach,
-                         keep_failed=keep_failed_segments)
-    except (EvalError, ValueError) as e:
+                         keep_failed=keep_failed_segments, workers=workers or default_workers())
+    except (EvalError, ValueError, RuntimeError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     summary = {**asdict(s), "handover_success_rate": s.handover_success_rate, "plan": asdict(plan),
-               "checkpoint": str(checkpoint), "wall_s": time.perf_counter() - state["t0"]}
+               "checkpoint": str(checkpoint), "wall_s": time.perf_counter() - state["t0"],
+               "workers": workers or default_workers()}
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     typer.echo(f"{s.attempts} attempts, {s.successes} successes, {s.interventions} interventions -> {s.segments} segments "
                f"({s.segment_frames} frames; {s.policy_frames} policy-driven frames and {s.failed_segments} failed "

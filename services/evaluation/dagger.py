@@ -85,8 +85,12 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
                  plan: Any | None = None, latency_steps: int = 4, image_size: tuple[int, int] = (160, 120),
                  min_segment: int = 8, on_attempt: Any | None = None,
                  noise_scale: float | None = None, cameras: tuple[str, ...] | None = None,
-                 approach: str = "hover", keep_failed: bool = False) -> DaggerSummary:
+                 approach: str = "hover", keep_failed: bool = False, workers: int = 1,
+                 shard_prefix: str = "dagger") -> DaggerSummary:
     """Run ``episodes`` policy attempts per task with a watching operator; write intervention segments.
+
+    ``workers`` > 1 splits every task's seeds into that many contiguous ranges, one worker process
+    each (:func:`dagger_round_parallel`): the same attempts, the same segments.
 
     ``approach``: how the operator comes onto grasps and presses when correcting ("hover" or
     "sweep", :class:`services.teleop.scripted.expert.Style`); match the demonstrations'.
@@ -94,6 +98,11 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     did not work (the box it could not lift from where the policy left it): it is counted in
     ``failed_segments`` and not written unless ``keep_failed``. Segments handed back to the policy
     are always written (what came after them is the policy's)."""
+    if workers > 1 and episodes > 1:
+        return dagger_round_parallel(checkpoint, tasks, episodes, out_dir, workers, seed0=seed0, plan=plan,
+                                     latency_steps=latency_steps, image_size=image_size, min_segment=min_segment,
+                                     on_attempt=on_attempt, noise_scale=noise_scale, cameras=cameras,
+                                     approach=approach, keep_failed=keep_failed)
     import torch
 
     from services.evaluation.evaluate import check_checkpoint, check_tasks
@@ -116,7 +125,7 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = DaggerSummary()
-    writer = RobotShardWriter(out, prefix="dagger", episodes_per_shard=64)
+    writer = RobotShardWriter(out, prefix=shard_prefix, episodes_per_shard=64)
     try:
         for task in tasks:
             pt = summary.per_task.setdefault(task, {"attempts": 0, "successes": 0, "interventions": 0, "segments": 0,
@@ -157,3 +166,91 @@ def dagger_round(checkpoint: Path | str, tasks: list[str], episodes: int, out_di
     writer.close()
     summary.shards = list(writer.shards)
     return summary
+
+
+@dataclass
+class AttemptNote:
+    """What a worker reports of each attempt as it ends (the episode itself stays in the worker)."""
+
+    task: str
+    seed: int
+    reason: str
+    success: bool
+    interventions: list[Any]
+
+
+def _round_worker(queue: Any, k: int, args: tuple, kwargs: dict[str, Any]) -> None:
+    def note(res: Any) -> None:
+        queue.put(("attempt", k, AttemptNote(res.task, res.seed, res.reason, bool(res.success),
+                                             [None] * len(res.interventions))))
+
+    try:
+        s = dagger_round(*args, **kwargs, on_attempt=note, shard_prefix=f"dagger-w{k}")
+        queue.put(("done", k, s))
+    except BaseException as e:  # noqa: BLE001 - the parent re-raises it
+        queue.put(("error", k, f"{type(e).__name__}: {e}"))
+
+
+def merge_summaries(parts: list[DaggerSummary]) -> DaggerSummary:
+    """One round's summary from the summaries of its seed ranges."""
+    out = DaggerSummary()
+    for p in parts:
+        for f in ("attempts", "successes", "interventions", "handovers_ok", "segments", "segment_frames",
+                  "failed_segments", "policy_frames"):
+            setattr(out, f, getattr(out, f) + getattr(p, f))
+        out.shards += p.shards
+        for task, counts in p.per_task.items():
+            mine = out.per_task.setdefault(task, dict.fromkeys(counts, 0))
+            for key, v in counts.items():
+                mine[key] = mine.get(key, 0) + v
+    out.shards.sort()
+    return out
+
+
+def dagger_round_parallel(checkpoint: Path | str, tasks: list[str], episodes: int, out_dir: Path | str, workers: int, *,
+                          seed0: int = 20_000, on_attempt: Any | None = None, **kwargs: Any) -> DaggerSummary:
+    """:func:`dagger_round` in ``workers`` processes, each on a contiguous range of every task's seeds and
+    writing its own shards (``dagger-w{k}-*.tar``) into ``out_dir``; ``on_attempt`` gets an
+    :class:`AttemptNote` per attempt in this process. A worker that fails fails the round, with its reason."""
+    import multiprocessing as mp
+
+    from services.evaluation.evaluate import check_checkpoint, check_tasks
+    from services.teleop.scripted.expert import check_approach
+
+    check_tasks(tasks)  # refuse before any process starts
+    check_checkpoint(checkpoint, kwargs.get("latency_steps", 4))
+    check_approach(kwargs.get("approach", "hover"))
+    n = min(workers, episodes)
+    bounds = [round(i * episodes / n) for i in range(n + 1)]
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    procs = []
+    for k in range(n):
+        args = (checkpoint, tasks, bounds[k + 1] - bounds[k], out_dir)
+        kw = {**kwargs, "seed0": seed0 + bounds[k], "workers": 1}
+        p = ctx.Process(target=_round_worker, args=(queue, k, args, kw), daemon=True)
+        p.start()
+        procs.append(p)
+    parts: dict[int, DaggerSummary] = {}
+    try:
+        while len(parts) < n:
+            try:
+                kind, k, payload = queue.get(timeout=5.0)
+            except Exception:  # noqa: BLE001 - queue.Empty: check that every worker is still there
+                dead = [i for i, p in enumerate(procs) if not p.is_alive() and i not in parts]
+                if dead and queue.empty():
+                    raise RuntimeError(f"DAgger worker(s) {dead} died (exit codes "
+                                       f"{[procs[i].exitcode for i in dead]})") from None
+                continue
+            if kind == "attempt" and on_attempt is not None:
+                on_attempt(payload)
+            elif kind == "done":
+                parts[k] = payload
+            elif kind == "error":
+                raise RuntimeError(f"DAgger worker {k} (seeds {seed0 + bounds[k]}..{seed0 + bounds[k + 1] - 1}): {payload}")
+    finally:
+        for p in procs:
+            p.join(timeout=10.0)
+            if p.is_alive():
+                p.terminate()
+    return merge_summaries([parts[k] for k in range(n)])

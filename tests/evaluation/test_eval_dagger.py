@@ -72,3 +72,32 @@ def test_a_correction_that_fails_is_not_written_unless_asked(tmp_path):
     k = dagger_round(ck, ["press_button"], 1, tmp_path / "keep", seed0=20_000, plan=late,
                      keep_failed=True)
     assert k.failed_segments == 0 and k.segments == 1 and 12 <= k.segment_frames <= 16, "0.5 s at 30 Hz"
+
+
+@pytest.mark.slow
+def test_a_round_in_two_workers_writes_the_same_segments(tmp_path):
+    """`egosteer dagger-round --workers 2`: each worker takes a range of the seeds and writes its own
+    shards; the round's attempts, interventions and segments are those of one process."""
+    from services.evaluation.dagger import dagger_round
+    from services.policy.model import build_model, default_transform, get_config, save_checkpoint
+    from services.teleop.scripted.operator import InterventionPlan
+    from shared.episode import read_shard
+
+    cfg = get_config("egosteer-tiny")
+    cfg.flow.train_max_delay = 5
+    ck = save_checkpoint(tmp_path / "ck", build_model(cfg, seed=0), default_transform(cfg))
+    plan = InterventionPlan(on_stall=True, stall_s=1.0, handback_after=1.0, max_interventions=1)
+    kw = dict(seed0=20_000, plan=plan, image_size=(64, 48))
+    one = dagger_round(ck, ["press_button"], 2, tmp_path / "one", **kw)
+    notes = []
+    two = dagger_round(ck, ["press_button"], 2, tmp_path / "two", workers=2, on_attempt=notes.append, **kw)
+    assert sorted((n.task, n.seed) for n in notes) == [("press_button", 20_000), ("press_button", 20_001)]
+    for f in ("attempts", "successes", "interventions", "segments", "segment_frames", "failed_segments", "policy_frames"):
+        assert getattr(two, f) == getattr(one, f), f
+    assert two.per_task == one.per_task
+    assert [p.split("/")[-1].rsplit("-", 1)[0] for p in two.shards] == ["dagger-w0", "dagger-w1"][:len(two.shards)]
+
+    def segs(shards):
+        return sorted((e.key, len(e)) for s in shards for e in read_shard(s))
+
+    assert segs(two.shards) == segs(one.shards) and one.segments >= 1
