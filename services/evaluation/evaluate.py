@@ -4,7 +4,8 @@ In one process (the default) every trial runs the same cores as the live stack (
 controller, arbiter with the RTC executor, the policy runtime) on simulated time, with inference
 latency simulated as ``latency_steps`` action steps, so it is faster than real time and every count
 is reproducible from (checkpoint, task, seed). A trial that crashes is recorded as an error with
-its reason and the evaluation goes on.
+its reason and the evaluation goes on (with ``--workers``, services/evaluation/parallel.py, also a
+trial whose process dies).
 """
 
 from __future__ import annotations
