@@ -150,11 +150,12 @@ def eval_command(
 def _write_run(out: Path, checkpoint: Path, **settings) -> None:
     """``OUT/run.json``: what this evaluation ran, so that ``egosteer eval-merge`` can refuse shards
     that are not slices of one evaluation (other weights, delay, resolution, noise or blending)."""
-    from services.evaluation.report import write_run
+    from services.evaluation.report import machine_info, write_run
     from services.policy.runtime import checkpoint_id, weights_digest
 
     write_run(out, {"checkpoint": str(checkpoint), "checkpoint_id": checkpoint_id(checkpoint).partition("@")[2],
-                    "weights_sha256": weights_digest(checkpoint), **settings})
+                    "weights_sha256": weights_digest(checkpoint), **settings,
+                    **({} if settings.get("live") else {"machine": machine_info()})})  # live: the stack's machine ran it
 
 
 def eval_merge_command(

@@ -18,8 +18,9 @@ from services.evaluation.report import (RUN_FILE, SHARD_FREE_KEYS, MergeError, T
                                         summarize, trial_key)
 
 #: run settings that make two evaluations different experiments rather than two checkpoints on one
-#: experiment (the weights are what a comparison is about, so they may differ)
-COMPARE_FREE_KEYS = (*SHARD_FREE_KEYS, "checkpoint_id", "weights_sha256")
+#: experiment (the weights are what a comparison is about, so they may differ; the machine may not
+#: without a warning: another CPU type can change a trial's outcome, report.machine_info)
+COMPARE_FREE_KEYS = (*(k for k in SHARD_FREE_KEYS if k != "machine"), "checkpoint_id", "weights_sha256")
 
 
 def sign_test_p(only_a: int, only_b: int) -> float:

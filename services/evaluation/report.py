@@ -151,8 +151,42 @@ def write(out_dir: Path, trials: list[Trial], summary: dict[str, Any], title: st
 
 RUN_FILE = "run.json"
 #: what may differ between shards of one evaluation (``workers``: how many processes ran it, which does
-#: not change a result; services/evaluation/parallel.py)
-SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint", "shards", "workers")
+#: not change a result; services/evaluation/parallel.py; ``machine``: shards may run on several
+#: machines, but a merge warns when their CPUs differ, see :func:`machine_info`)
+SHARD_FREE_KEYS = ("tasks", "trials", "seed0", "checkpoint", "shards", "workers", "machine")
+
+
+def machine_info() -> dict[str, Any]:
+    """What a trial's outcome can depend on besides (checkpoint, task, seed): the CPU and the kernels
+    torch dispatches to on it, and the library versions. Why: on one machine every trial is bit-identical
+    whatever the order or the process; across CPU types the floating-point results differ in the last
+    bits, and contact-rich trials diverge from there (benchmarks/README.md, session 28: the served
+    policy's `lift_box` 11/20 on session 28's machine, an AMD EPYC with AVX2 kernels, and 15/20 on session 23's)."""
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info: dict[str, Any] = {"cpu": cpu}
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    except Exception:  # noqa: BLE001 - a record, not a requirement
+        pass
+    try:
+        import mujoco
+
+        info["mujoco"] = mujoco.__version__
+    except Exception:  # noqa: BLE001
+        pass
+    return info
 
 
 class MergeError(ValueError):
@@ -240,6 +274,10 @@ def merge_shards(shards: list[tuple[Path, list[Trial], dict[str, Any] | None]]) 
                 continue
             seen[key] = (d, t)
             out.append(t)
+    machines = {json.dumps(r.get("machine"), sort_keys=True) for _, r in runs if r.get("machine") is not None}
+    if len(machines) > 1:
+        warnings.append("the shards ran on different machines (" + " vs ".join(sorted(machines)) + "): a trial can "
+                        "end differently on another CPU type, so compare checkpoints on one machine type")
     if twice:
         warnings.append(f"{len(twice)} trials in more than one shard with the same outcome, counted once: "
                         + ", ".join(twice[:5]) + (" ..." if len(twice) > 5 else ""))

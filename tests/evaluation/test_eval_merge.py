@@ -97,3 +97,22 @@ def test_a_shard_killed_mid_write_counts_what_it_finished(shards, tmp_path):
     r = _run(["eval-merge", str(dead), "--out", str(tmp_path / "m")])
     assert r.exit_code == 0, r.output
     assert _trials(tmp_path / "m") == _trials(shards / "whole")[:2]
+
+
+def test_shards_from_another_cpu_merge_with_a_warning_and_compare_with_one(shards, tmp_path):
+    """Every run records its machine (CPU, torch's kernels, versions): shards may come from several
+    machines, but a trial can end differently on another CPU type, so the merge and the comparison say so."""
+    run = json.loads((shards / "a" / "run.json").read_text())
+    assert run["machine"]["cpu"] and run["machine"]["torch"] and "mujoco" in run["machine"]
+    other = tmp_path / "other"
+    shutil.copytree(shards / "b", other)
+    (other / "run.json").write_text(json.dumps({**run, "seed0": 10002, "trials": 1,
+                                                "machine": {**run["machine"], "cpu": "Some Other CPU"}}))
+    r = _run(["eval-merge", str(shards / "a"), str(other), "--out", str(tmp_path / "m")])
+    assert r.exit_code == 0, r.output
+    assert "different machines" in r.output and "Some Other CPU" in r.output
+    r = _run(["eval-compare", str(shards / "b"), str(other)])
+    assert r.exit_code == 0, r.output
+    assert "the runs differ in machine" in r.output
+    r = _run(["eval-compare", str(shards / "a"), str(shards / "whole")])
+    assert r.exit_code == 0 and "differ in machine" not in r.output, r.output
