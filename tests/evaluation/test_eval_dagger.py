@@ -57,20 +57,22 @@ def test_round_writes_only_intervention_frames(tmp_path):
 @pytest.mark.slow
 def test_a_correction_that_fails_is_not_written_unless_asked(tmp_path):
     """The operator takes over half a second before the time limit, so its correction cannot finish:
-    a failed correction is a wrong label, dropped and counted, and kept only on request."""
+    a failed correction is a wrong label, dropped and counted, and kept only on request. On
+    `close_laptop`, whose only end before the limit is success: on `press_button` an untrained policy
+    can press a wrong button first, and whether it does depends on the CPU type (session 28)."""
     from services.policy.model import build_model, default_transform, get_config, save_checkpoint
     from services.teleop.scripted.operator import InterventionPlan
 
     cfg = get_config("egosteer-tiny")
     cfg.flow.train_max_delay = 5
     ck = save_checkpoint(tmp_path / "ck", build_model(cfg, seed=0), default_transform(cfg))
-    late = InterventionPlan(at=(14.5,), on_stall=False, max_interventions=1)
-    s = dagger_round(ck, ["press_button"], 1, tmp_path / "drop", seed0=20_000, plan=late)
+    late = InterventionPlan(at=(24.5,), on_stall=False, max_interventions=1)
+    s = dagger_round(ck, ["close_laptop"], 1, tmp_path / "drop", seed0=20_000, plan=late, image_size=(64, 48))
     assert s.attempts == 1 and s.interventions == 1 and s.successes == 0
     assert s.failed_segments == 1 and s.segments == 0 and s.segment_frames == 0 and not s.shards
-    assert s.per_task["press_button"]["failed_segments"] == 1
-    k = dagger_round(ck, ["press_button"], 1, tmp_path / "keep", seed0=20_000, plan=late,
-                     keep_failed=True)
+    assert s.per_task["close_laptop"]["failed_segments"] == 1
+    k = dagger_round(ck, ["close_laptop"], 1, tmp_path / "keep", seed0=20_000, plan=late,
+                     keep_failed=True, image_size=(64, 48))
     assert k.failed_segments == 0 and k.segments == 1 and 12 <= k.segment_frames <= 16, "0.5 s at 30 Hz"
 
 
