@@ -57,7 +57,7 @@ def eval_command(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator, check_checkpoint, check_tasks
-    from services.evaluation.parallel import default_workers, evaluate
+    from services.evaluation.parallel import evaluate
     from services.evaluation.paraphrase import unseen_paraphrase
     from services.evaluation.report import markdown, trial_line, write
 
@@ -68,10 +68,7 @@ def eval_command(
     if condition_steps is not None and (condition_steps < 0 or prefix_mode != "rtc"):
         typer.echo("error: --condition-steps needs --prefix-mode rtc and N >= 0", err=True)
         raise typer.Exit(2)
-    if workers < 0:
-        typer.echo("error: --workers must be >= 0", err=True)
-        raise typer.Exit(2)
-    workers = workers or default_workers()
+    workers = _workers(workers)
     console = Console()
     node = None
     ev = None
@@ -145,6 +142,17 @@ def eval_command(
     js, md = write(out, results, summary, title=title)
     console.print(markdown(summary, title=title))
     console.print(f"wrote {md} and {js}")
+
+
+def _workers(n: int) -> int:
+    """``--workers`` resolved (0: one per core), or exit 2 with the reason."""
+    from services.evaluation.parallel import resolve_workers
+
+    try:
+        return resolve_workers(n)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2)
 
 
 def _write_run(out: Path, checkpoint: Path, **settings) -> None:
@@ -326,13 +334,13 @@ def loop_command(
     """collect -> post-train -> evaluate -> DAgger round -> refine -> evaluate, in one command."""
     from services.evaluation.evaluate import EvalError
     from services.evaluation.loop import LoopConfig, run_loop
-    from services.evaluation.parallel import default_workers
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
+    workers = _workers(workers)
     try:
         run_loop(LoopConfig(tasks=names, demos=demos, trials=trials, dagger_attempts=dagger_attempts,
                             posttrain_steps=posttrain_steps, dagger_steps=dagger_steps, batch_size=batch_size,
-                            eval_workers=workers or default_workers()), out)
+                            eval_workers=workers), out)
     except EvalError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
@@ -358,16 +366,16 @@ def ablate_rtc_command(
 
     from services.evaluation.ablation import Variant, markdown, run_ablation
     from services.evaluation.evaluate import EvalError
-    from services.evaluation.parallel import default_workers
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
+    workers = _workers(workers)
     console = Console()
     variants = [Variant(f"{name}{f'-blend{b}' if b else ''}", ck, mode, b) for b in blend_steps
                 for name, ck, mode in (("rtc", rtc_checkpoint, "rtc"), ("no-rtc", no_rtc_checkpoint, "naive"))]
     try:
         res = run_ablation(variants, names, trials, out, seed0=seed0, latency_steps=latency_steps, image_size=(width, height),
                            progress=lambda v, tr: console.print(f"{v}: {tr.task} seed {tr.seed}: {tr.reason}"),
-                           noise_scale=noise_scale, workers=workers or default_workers())
+                           noise_scale=noise_scale, workers=workers)
     except EvalError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)
@@ -411,10 +419,10 @@ def dagger_round_command(
 
     from services.evaluation.dagger import dagger_round
     from services.evaluation.evaluate import EvalError
-    from services.evaluation.parallel import default_workers
     from services.teleop.scripted.operator import InterventionPlan
 
     names = [t.strip() for t in tasks.split(",") if t.strip()]
+    workers = _workers(workers)
     plan = InterventionPlan(on_stall=True, stall_s=stall_s, handback_after=handback_after, max_interventions=max_interventions)
     total = len(names) * attempts
     state = {"n": 0, "t0": time.perf_counter()}
@@ -428,13 +436,13 @@ def dagger_round_command(
     try:
         s = dagger_round(checkpoint, names, attempts, out, seed0=seed0, plan=plan, latency_steps=latency_steps,
                          image_size=(width, height), noise_scale=noise_scale, on_attempt=said, approach=approach,
-                         keep_failed=keep_failed_segments, workers=workers or default_workers())
+                         keep_failed=keep_failed_segments, workers=workers)
     except (EvalError, ValueError, RuntimeError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     summary = {**asdict(s), "handover_success_rate": s.handover_success_rate, "plan": asdict(plan),
                "checkpoint": str(checkpoint), "wall_s": time.perf_counter() - state["t0"],
-               "workers": workers or default_workers()}
+               "workers": workers}
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     typer.echo(f"{s.attempts} attempts, {s.successes} successes, {s.interventions} interventions -> {s.segments} segments "
                f"({s.segment_frames} frames; {s.policy_frames} policy-driven frames and {s.failed_segments} failed "

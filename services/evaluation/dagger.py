@@ -213,6 +213,7 @@ def dagger_round_parallel(checkpoint: Path | str, tasks: list[str], episodes: in
     writing its own shards (``dagger-w{k}-*.tar``) into ``out_dir``; ``on_attempt`` gets an
     :class:`AttemptNote` per attempt in this process. A worker that fails fails the round, with its reason."""
     import multiprocessing as mp
+    import queue as queues
 
     from services.evaluation.evaluate import check_checkpoint, check_tasks
     from services.teleop.scripted.expert import check_approach
@@ -236,7 +237,7 @@ def dagger_round_parallel(checkpoint: Path | str, tasks: list[str], episodes: in
         while len(parts) < n:
             try:
                 kind, k, payload = queue.get(timeout=5.0)
-            except Exception:  # noqa: BLE001 - queue.Empty: check that every worker is still there
+            except queues.Empty:  # check that every worker is still there
                 dead = [i for i, p in enumerate(procs) if not p.is_alive() and i not in parts]
                 if dead and queue.empty():
                     raise RuntimeError(f"DAgger worker(s) {dead} died (exit codes "

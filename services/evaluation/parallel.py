@@ -55,6 +55,13 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def resolve_workers(n: int) -> int:
+    """A ``--workers`` value: ``n`` processes, 0 for one per core; refused below 0."""
+    if n < 0:
+        raise ValueError(f"--workers must be >= 0 (0: one per core), not {n}")
+    return n or default_workers()
+
+
 def _serve(conn: Connection, checkpoint: Path, config: EvalConfig) -> None:
     """A worker: build one evaluator, then run the trials it is handed until it gets ``None``."""
     try:
