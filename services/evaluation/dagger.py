@@ -233,6 +233,7 @@ def dagger_round_parallel(checkpoint: Path | str, tasks: list[str], episodes: in
         p.start()
         procs.append(p)
     parts: dict[int, DaggerSummary] = {}
+    ok = False
     try:
         while len(parts) < n:
             try:
@@ -249,9 +250,11 @@ def dagger_round_parallel(checkpoint: Path | str, tasks: list[str], episodes: in
                 parts[k] = payload
             elif kind == "error":
                 raise RuntimeError(f"DAgger worker {k} (seeds {seed0 + bounds[k]}..{seed0 + bounds[k + 1] - 1}): {payload}")
+        ok = True
     finally:
-        for p in procs:
-            p.join(timeout=10.0)
+        for p in procs:  # done: they are exiting; failed: the round is void, stop the others now
+            p.join(timeout=10.0 if ok else 0.1)
             if p.is_alive():
                 p.terminate()
+                p.join(timeout=5.0)
     return merge_summaries([parts[k] for k in range(n)])

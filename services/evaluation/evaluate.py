@@ -177,16 +177,21 @@ def right_object(priv0: dict[str, Any], priv1: dict[str, Any]) -> tuple[bool | N
     return not moved, moved
 
 
+def trial_items(tasks: Sequence[str], trials: int, seed0: int) -> list[tuple[str, int]]:
+    """The (task, seed) of every trial in the canonical order, task by task: trial ``i`` of every task
+    uses seed ``seed0 + i``, the same initial states for every checkpoint."""
+    return [(task, seed0 + i) for task in tasks for i in range(trials)]
+
+
 def run_trials(trial: Callable[[str, int], Trial], tasks: Sequence[str], trials: int, seed0: int,
                progress: Callable[[Trial], None] | None = None) -> tuple[list[Trial], dict[str, Any]]:
-    """Trial ``i`` of every task uses seed ``seed0 + i``: the same initial states for every checkpoint."""
+    """Every trial of :func:`trial_items`, in this process, in that order."""
     out = []
-    for task in tasks:
-        for i in range(trials):
-            tr = trial(task, seed0 + i)
-            out.append(tr)
-            if progress is not None:
-                progress(tr)
+    for task, seed in trial_items(tasks, trials, seed0):
+        tr = trial(task, seed)
+        out.append(tr)
+        if progress is not None:
+            progress(tr)
     return out, summarize(out)
 
 

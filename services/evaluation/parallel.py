@@ -24,7 +24,7 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator, check_checkpoint, check_tasks
+from services.evaluation.evaluate import EvalConfig, EvalError, Evaluator, check_checkpoint, check_tasks, trial_items
 from services.evaluation.report import Trial, summarize
 
 
@@ -36,7 +36,7 @@ def evaluate(checkpoint: Path | str, config: EvalConfig, workers: int = 1,
         return Evaluator(checkpoint, config).run(progress=progress)
     check_tasks(config.tasks)  # the cheap refusals before any process starts
     check_checkpoint(checkpoint, config.latency_steps, config.prefix_mode)
-    items = [(task, config.seed0 + i) for task in config.tasks for i in range(config.trials)]
+    items = trial_items(config.tasks, config.trials, config.seed0)
     pool = _Pool(Path(checkpoint), config, min(workers, len(items)))
     try:
         done = pool.run(items, progress)
