@@ -31,6 +31,8 @@ WeightOpt = Annotated[list[str], typer.Option("--weight", help="NAME=W quality w
 SegOpt = Annotated[list[str], typer.Option("--segments", help="NAME=all|intervention, repeatable")]
 PointerOnlyOpt = Annotated[list[str], typer.Option(
     "--pointer-only", help="NAME: train the pointer on this dataset, its actions masked out of L_CFM; repeatable")]
+TasksOpt = Annotated[list[str], typer.Option(
+    "--tasks", help="NAME=TASK[,TASK...]: only those tasks' episodes of this dataset; repeatable")]
 RunDirOpt = Annotated[Optional[Path], typer.Option("--run-dir", help="where checkpoints and metrics go")]
 StepsOpt = Annotated[Optional[int], typer.Option("--steps", help="optimizer steps")]
 BatchOpt = Annotated[Optional[int], typer.Option("--batch-size", help="global batch size")]
@@ -51,7 +53,7 @@ def _kv(items: list[str], what: str) -> dict[str, str]:
 def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], segments: list[str],
                run_dir: Path | None, steps: int | None, batch_size: int | None, sets: list[str],
                resume: bool | None, base_datasets: list[dict[str, Any]] | None,
-               pointer_only: list[str] | None = None) -> dict[str, Any]:
+               pointer_only: list[str] | None = None, tasks: list[str] | None = None) -> dict[str, Any]:
     import yaml
 
     ov: dict[str, Any] = {}
@@ -71,6 +73,10 @@ def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], s
     if resume is not None:
         ov["checkpoint.resume"] = resume
     w, sg = _kv(weights, "--weight"), _kv(segments, "--segments")
+    tk = {n: [t.strip() for t in v.split(",") if t.strip()] for n, v in _kv(tasks or [], "--tasks").items()}
+    empty = sorted(n for n, v in tk.items() if not v)
+    if empty:
+        raise typer.BadParameter(f"--tasks names no task for {empty} (NAME=TASK[,TASK...])")
     po = set(pointer_only or [])
     groups: dict[str, list[str]] = {}
     for s in shards:
@@ -79,10 +85,12 @@ def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], s
     named = set(groups) if shards else {d.get("name") for d in (base_datasets or [])}
     if po - named:
         raise typer.BadParameter(f"--pointer-only names no dataset: {sorted(po - named)} (datasets: {sorted(named)})")
+    if set(tk) - named:
+        raise typer.BadParameter(f"--tasks names no dataset: {sorted(set(tk) - named)} (datasets: {sorted(named)})")
     if shards:
         ov["data.datasets"] = [{"name": n, "shards": p, "weight": float(w.get(n, 1.0)), "segments": sg.get(n, "all"),
-                                "action_loss": n not in po} for n, p in groups.items()]
-    elif (w or sg or po) and base_datasets:
+                                "action_loss": n not in po, "tasks": tk.get(n, [])} for n, p in groups.items()]
+    elif (w or sg or po or tk) and base_datasets:
         ds = [dict(d) for d in base_datasets]
         for d in ds:
             if d["name"] in w:
@@ -91,6 +99,8 @@ def _overrides(checkpoint: Path | None, shards: list[str], weights: list[str], s
                 d["segments"] = sg[d["name"]]
             if d["name"] in po:
                 d["action_loss"] = False
+            if d["name"] in tk:
+                d["tasks"] = tk[d["name"]]
         ov["data.datasets"] = ds
     return ov
 
@@ -120,10 +130,11 @@ def _base_datasets(config: Path | None) -> list[dict[str, Any]] | None:
 
 def _recipe_command(recipe: str):
     def command(config: ConfigOpt = None, checkpoint: CkptOpt = None, shards: ShardsOpt = [], weight: WeightOpt = [],
-                segments: SegOpt = [], pointer_only: PointerOnlyOpt = [], run_dir: RunDirOpt = None,
-                steps: StepsOpt = None, batch_size: BatchOpt = None, set_: SetOpt = [], resume: ResumeOpt = None) -> None:
+                segments: SegOpt = [], pointer_only: PointerOnlyOpt = [], tasks: TasksOpt = [],
+                run_dir: RunDirOpt = None, steps: StepsOpt = None, batch_size: BatchOpt = None, set_: SetOpt = [],
+                resume: ResumeOpt = None) -> None:
         ov = _overrides(checkpoint, shards, weight, segments, run_dir, steps, batch_size, set_, resume,
-                        _base_datasets(config), pointer_only)
+                        _base_datasets(config), pointer_only, tasks)
         _run(recipe, config, ov)
 
     command.__doc__ = {
@@ -148,7 +159,7 @@ def run_cmd(config: Annotated[Path, typer.Argument(help="YAML config (its 'recip
 
 @app.command()
 def inspect(config: ConfigOpt = None, shards: ShardsOpt = [], weight: WeightOpt = [], segments: SegOpt = [],
-            pointer_only: PointerOnlyOpt = [], set_: SetOpt = []) -> None:
+            pointer_only: PointerOnlyOpt = [], tasks: TasksOpt = [], set_: SetOpt = []) -> None:
     """Index the shards and print datasets, frames, mixture probabilities and skipped items (no training)."""
     import logging
     import tempfile
@@ -158,7 +169,8 @@ def inspect(config: ConfigOpt = None, shards: ShardsOpt = [], weight: WeightOpt 
     from services.trainer.episodes import WarnOnce
 
     logging.basicConfig(level=logging.WARNING)
-    ov = _overrides(None, shards, weight, segments, None, None, None, set_, None, _base_datasets(config), pointer_only)
+    ov = _overrides(None, shards, weight, segments, None, None, None, set_, None, _base_datasets(config), pointer_only,
+                    tasks)
     try:
         cfg = load_config(config, overrides=ov)
         paths = validate_paths(cfg)

@@ -582,4 +582,5 @@ def mixture_table(specs: list[DatasetSpec]) -> list[dict[str, Any]]:
     return [{"dataset": s.name, "shards": len(s.shards), "episodes": sum(len(x.episodes) for x in s.shards),
              "frames": s.frames, "weight": s.weight, "sampling_weight": round(s.sampling_weight, 3),
              "action_loss": s.action_loss,
+             "tasks": sorted({e.task for x in s.shards for e in x.episodes if e.task}),
              "probability": round(float(q), 4)} for s, q in zip(specs, p)]

@@ -9,7 +9,7 @@ import sys
 from typer.testing import CliRunner
 
 from services.trainer.cli import app
-from trainer_helpers import REPO, corrupt_copy, subprocess_env
+from trainer_helpers import REPO, corrupt_copy, subprocess_env, write_task_shard
 
 runner = CliRunner()
 
@@ -40,6 +40,22 @@ def test_inspect_shows_a_pointer_only_dataset_and_refuses_an_unknown_name(shard_
     assert rows["open"]["action_loss"] is False and rows["a"]["action_loss"] is True
     r = runner.invoke(app, [*args, "--pointer-only", "opne"])
     assert r.exit_code != 0 and "names no dataset" in r.output
+
+
+def test_inspect_keeps_only_the_named_tasks_of_a_dataset(tmp_path):
+    """``--tasks dagger=b``: a round's segments of one task join the demos of all; typos are refused."""
+    demo = write_task_shard(tmp_path / "demo.tar", [("a", 40), ("b", 40)], 1)
+    dag = write_task_shard(tmp_path / "dag.tar", [("a", 30), ("b", 31), ("c", 32)], 2)
+    args = ["inspect", "--shards", f"robot={demo}", "--shards", f"dagger={dag}"]
+    r = runner.invoke(app, [*args, "--tasks", "dagger=b, c"])
+    assert r.exit_code == 0, r.output
+    rows = {d["dataset"]: d for d in json.loads(r.stdout)["datasets"]}
+    assert rows["dagger"]["tasks"] == ["b", "c"] and rows["dagger"]["frames"] == 31 + 32
+    assert rows["robot"]["tasks"] == ["a", "b"] and rows["robot"]["episodes"] == 2
+    r = runner.invoke(app, [*args, "--tasks", "daggr=b"])
+    assert r.exit_code != 0 and "names no dataset" in r.output
+    r = runner.invoke(app, [*args, "--tasks", "dagger="])
+    assert r.exit_code != 0 and "names no task" in r.output
 
 
 def test_flops_command_predicts_throughput():

@@ -20,7 +20,7 @@ from services.trainer.data import (
     mixture_probabilities,
 )
 from services.trainer.episodes import EpisodeEntry, SampleAssembler, ShardIndex, WarnOnce, index_shard, load_episode
-from trainer_helpers import corrupt_copy, write_intervention_shard, write_shard_with_nan_actions
+from trainer_helpers import corrupt_copy, write_intervention_shard, write_shard_with_nan_actions, write_task_shard
 
 
 def _spec(specs, tiny_cfg, **kw):
@@ -272,28 +272,14 @@ def test_robot_episodes_from_the_recorder_give_both_cameras(tmp_path, tiny_cfg):
     assert out["camera_present"].tolist() == [True, True] and out["wm_camera_valid"].tolist() == [True, True]
 
 
-def _task_shard(path, tasks_and_frames, seed):
-    """One shard whose episodes name their task in meta source.task, as the sim recorder writes it."""
-    from services.curation.episode_format import make_key, write_shard
-    from services.trainer.synthetic import synthetic_episode
-
-    eps = []
-    for i, (task, n) in enumerate(tasks_and_frames):
-        ep = synthetic_episode(make_key(f"{task}-{seed}", 0, i), n, (64, 64), seed=seed * 1000 + i)
-        ep.source = {"dataset": "egosteer-sim", "task": task, "seed": i}
-        eps.append(ep)
-    write_shard(str(path), eps)
-    return str(path)
-
-
 def test_task_filter_and_task_balance(tmp_path, tiny_cfg):
     """A DAgger-like mixture: demos of two tasks (3:1 frames) + segments of task b only. With
     balance="task" both tasks get half of the draws, and inside b the two datasets split by
     w * sqrt(n); a tasks filter keeps only the named task's episodes."""
     from services.trainer.config import DatasetConfig
 
-    demo = _task_shard(tmp_path / "demo.tar", [("a", 60), ("a", 60), ("a", 60), ("b", 60)], 1)
-    dag = _task_shard(tmp_path / "dag.tar", [("b", 30), ("b", 31)], 2)
+    demo = write_task_shard(tmp_path / "demo.tar", [("a", 60), ("a", 60), ("a", 60), ("b", 60)], 1)
+    dag = write_task_shard(tmp_path / "dag.tar", [("b", 30), ("b", 31)], 2)
     ds = [DatasetConfig("robot", [demo], 1.0), DatasetConfig("dagger", [dag], 3.0)]
     paths = {"robot": [demo], "dagger": [dag]}
 

@@ -102,3 +102,17 @@ def subprocess_env() -> dict[str, str]:
     env.pop("WORLD_SIZE", None)
     env.pop("RANK", None)
     return env
+
+
+def write_task_shard(path, tasks_and_frames: list[tuple[str, int]], seed: int) -> str:
+    """One shard whose episodes name their task in meta source.task, as the sim recorder writes it."""
+    from services.curation.episode_format import make_key, write_shard
+    from services.trainer.synthetic import synthetic_episode
+
+    eps = []
+    for i, (task, n) in enumerate(tasks_and_frames):
+        ep = synthetic_episode(make_key(f"{task}-{seed}", 0, i), n, (64, 64), seed=seed * 1000 + i)
+        ep.source = {"dataset": "egosteer-sim", "task": task, "seed": i}
+        eps.append(ep)
+    write_shard(str(path), eps)
+    return str(path)
