@@ -209,31 +209,35 @@ def eval_merge_command(
 
 def eval_compare_command(
     a: Annotated[Path, typer.Argument(help="the baseline: an `egosteer eval --out` or `eval-merge --out` directory")],
-    b: Annotated[Path, typer.Argument(help="the candidate, run on the same seeds")],
+    b: Annotated[list[Path], typer.Argument(help="the candidate(s), run on the same seeds")],
     out: Annotated[Optional[Path], typer.Option(help="write compare.md and compare.json here")] = None,
 ) -> None:
-    """Compare two evaluations trial by trial on the seeds both ran: each run's successes per task, the
-    trials only one solved and the sign test on that split (is B's gain more than the seeds' luck?).
+    """Compare evaluations trial by trial on the seeds they all ran. With one candidate: each run's
+    successes per task, the trials only one solved and the sign test on that split (is B's gain more
+    than the seeds' luck?). With several: one table, a row per run, each against the baseline.
 
     Refused (exit 2) when the runs share no trial; a warning names each run setting (delay, resolution,
-    noise, blending) they did not share."""
+    noise, blending) a candidate did not share with the baseline."""
     import json
 
     from rich.console import Console
 
-    from services.evaluation.compare import compare_dirs, compare_markdown
+    from services.evaluation.compare import compare_dirs, compare_many_dirs, compare_many_markdown, compare_markdown
     from services.evaluation.report import MergeError
 
     console = Console(soft_wrap=True)
     try:
-        result, differences = compare_dirs(a, b)
+        if len(b) == 1:
+            result, differences = compare_dirs(a, b[0])
+        else:
+            result, differences = compare_many_dirs([a, *b])
     except MergeError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)
     for d in differences:
-        console.print(f"[yellow]warning:[/] the runs differ in {d}", highlight=False)
+        console.print(f"[yellow]warning:[/] {'the runs differ in ' if len(b) == 1 else ''}{d}", highlight=False)
     result["settings_differences"] = differences
-    md = compare_markdown(result)
+    md = compare_markdown(result) if len(b) == 1 else compare_many_markdown(result)
     console.print(md, highlight=False)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

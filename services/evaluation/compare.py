@@ -1,4 +1,4 @@
-"""Two evaluations of the same seeded trials, compared trial by trial.
+"""Two (or more) evaluations of the same seeded trials, compared trial by trial.
 
 Every trial's initial state is fixed by its seed, so two checkpoints run on the same trials can be
 compared in pairs: the trials both solve say nothing about which is better, only the ones exactly
@@ -110,4 +110,63 @@ def compare_markdown(result: dict[str, Any]) -> str:
     un = result["unpaired"]
     if un["only_in_a"] or un["only_in_b"]:
         lines.append(f"Not compared: {un['only_in_a']} trials only A ran, {un['only_in_b']} only B ran.")
+    return "\n".join(lines) + "\n"
+
+
+def compare_many(runs: list[tuple[str, list[Trial]]]) -> dict[str, Any]:
+    """A table of several evaluations on the trials every one of them ran: per run its successes per
+    task, its average task success, and its paired split against the first run (the baseline) with the
+    sign test. Why: a session's refinements and their controls are read against one baseline and
+    against each other, on exactly the same trials, in one table."""
+    if len(runs) < 2:
+        raise MergeError("a table needs at least two evaluations")
+    keys = set.intersection(*({trial_key(t) for t in trials} for _, trials in runs))
+    if not keys:
+        raise MergeError("the evaluations share no trial (task, seed, instruction kind): nothing to compare")
+    common = [[t for t in trials if trial_key(t) in keys] for _, trials in runs]
+    order = {trial_key(t): i for i, t in enumerate(common[0])}
+    common = [sorted(c, key=lambda t: order[trial_key(t)]) for c in common]
+    tasks = sorted({t.task for t in common[0]})
+    base = common[0]
+    rows = []
+    for (name, trials), c in zip(runs, common):
+        per_task = {task: sum(t.success for t in c if t.task == task) for task in tasks}
+        rows.append({"run": name, "tasks": per_task, "successes": sum(t.success for t in c), "trials": len(c),
+                     "average_task_success": summarize(c)["average_task_success"],
+                     "vs_baseline": paired_counts(list(zip(base, c))),
+                     "not_compared": len(trials) - len(c)})
+    trials_per_task = {task: sum(t.task == task for t in base) for task in tasks}
+    return {"tasks": trials_per_task, "rows": rows, "baseline": runs[0][0]}
+
+
+def compare_many_dirs(dirs: list[Path]) -> tuple[dict[str, Any], list[str]]:
+    """:func:`compare_many` on ``egosteer eval --out`` directories (rows named by the paths as given),
+    and every setting a run did not share with the baseline."""
+    loaded = [(d, *read_shard(d)) for d in dirs]
+    result = compare_many([(str(d), trials) for d, trials, _ in loaded])
+    base_run = loaded[0][2]
+    warnings = [f"{d} differs from the baseline in {x}" for d, _, run in loaded[1:]
+                for x in settings_differences(base_run, run)]
+    return result, warnings
+
+
+def compare_many_markdown(result: dict[str, Any]) -> str:
+    """One row per run: successes per task (of that task's trials), the total, the average task
+    success and the split against the baseline (trials only the baseline solved : only this run)."""
+    tasks = result["tasks"]
+    head = " | ".join(f"`{t}` (of {n})" for t, n in tasks.items())
+    lines = [f"### {len(result['rows'])} evaluations on the same {sum(tasks.values())} trials "
+             f"(baseline: {result['baseline']})", "",
+             f"| run | {head} | total | average | vs baseline | p (sign test) |",
+             "|" + "---|" * (len(tasks) + 5)]
+    for i, r in enumerate(result["rows"]):
+        v = r["vs_baseline"]
+        split = "baseline" if i == 0 else f"{v['only_a']} : {v['only_b']}"
+        p = "" if i == 0 else _p(v["p"])
+        cells = " | ".join(str(r["tasks"][t]) for t in tasks)
+        lines.append(f"| {r['run']} | {cells} | {r['successes']}/{r['trials']} | "
+                     f"{100 * r['average_task_success']:.1f} % | {split} | {p} |")
+    left = {r["run"]: r["not_compared"] for r in result["rows"] if r["not_compared"]}
+    if left:
+        lines += ["", "Not compared (trials not in every run): " + ", ".join(f"{k} {v}" for k, v in left.items()) + "."]
     return "\n".join(lines) + "\n"

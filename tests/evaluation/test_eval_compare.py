@@ -74,6 +74,30 @@ def test_cli_compares_a_real_evaluation_with_a_changed_copy(fixed_checkpoint, tm
     assert (tmp_path / "cmp" / "compare.md").read_text().startswith("### A = ")
 
 
+def test_a_table_of_several_runs_pairs_each_with_the_baseline_on_the_trials_all_ran(tmp_path):
+    """Three runs, one of which also ran a trial the others did not: the table counts the shared
+    trials only, says how many it left out, and gives each candidate its split against the first run."""
+    _write(tmp_path / "base", [_trial("lift_box", s, s < 5) for s in range(8)] + [_trial("press_button", s, False) for s in range(8)])
+    _write(tmp_path / "c1", [_trial("lift_box", s, s < 3) for s in range(8)] + [_trial("press_button", s, s < 4) for s in range(8)])
+    _write(tmp_path / "c2", [_trial("lift_box", s, 2 <= s < 8) for s in range(9)] + [_trial("press_button", s, False) for s in range(8)],
+           {"checkpoint": "c2", "latency_steps": 5, "image_size": [128, 96], "noise_scale": 0.0})
+    r = _run(["eval-compare", str(tmp_path / "base"), str(tmp_path / "c1"), str(tmp_path / "c2"), "--out", str(tmp_path / "t")])
+    assert r.exit_code == 0, r.output
+    assert f"warning: {tmp_path / 'c2'} differs from the baseline in latency_steps: 4 vs 5" in r.output
+    res = json.loads((tmp_path / "t" / "compare.json").read_text())
+    assert res["tasks"] == {"lift_box": 8, "press_button": 8}
+    base, c1, c2 = res["rows"]
+    assert (base["successes"], c1["successes"], c2["successes"]) == (5, 7, 6)
+    assert c1["tasks"] == {"lift_box": 3, "press_button": 4}
+    # c1 against the base: lift_box seeds 3-4 only the base, press_button 0-3 only c1
+    assert (c1["vs_baseline"]["only_a"], c1["vs_baseline"]["only_b"]) == (2, 4)
+    # c2: lift_box 0-1 only the base, 5-7 only c2; its seed 8 is not in every run
+    assert (c2["vs_baseline"]["only_a"], c2["vs_baseline"]["only_b"]) == (2, 3) and c2["not_compared"] == 1
+    assert c1["average_task_success"] == pytest.approx((3 / 8 + 4 / 8) / 2)
+    md = (tmp_path / "t" / "compare.md").read_text()
+    assert "| 2 : 4 |" in md and "5/16" in md and f"{tmp_path / 'c2'} 1" in md
+
+
 def test_cli_refuses_runs_without_a_shared_trial(tmp_path):
     _write(tmp_path / "a", [_trial("lift_box", s, True) for s in range(3)])
     _write(tmp_path / "b", [_trial("lift_box", s, True) for s in range(10, 13)])
@@ -81,3 +105,6 @@ def test_cli_refuses_runs_without_a_shared_trial(tmp_path):
     assert r.exit_code == 2 and "share no trial" in r.output
     r = _run(["eval-compare", str(tmp_path / "a"), str(tmp_path / "nowhere")])
     assert r.exit_code == 2 and "no trials.jsonl" in r.output
+    _write(tmp_path / "c", [_trial("lift_box", s, True) for s in range(1, 4)])
+    r = _run(["eval-compare", str(tmp_path / "a"), str(tmp_path / "c"), str(tmp_path / "b")])
+    assert r.exit_code == 2 and "share no trial" in r.output
