@@ -124,6 +124,9 @@ def compare_many(runs: list[tuple[str, list[Trial]]]) -> dict[str, Any]:
     if not keys:
         raise MergeError("the evaluations share no trial (task, seed, instruction kind): nothing to compare")
     common = [[t for t in trials if trial_key(t) in keys] for _, trials in runs]
+    twice = [name for (name, _), c in zip(runs, common) if len(c) != len(keys)]
+    if twice:
+        raise MergeError(f"{', '.join(twice)} holds a trial twice (task, seed, instruction kind): merge with eval-merge")
     order = {trial_key(t): i for i, t in enumerate(common[0])}
     common = [sorted(c, key=lambda t: order[trial_key(t)]) for c in common]
     tasks = sorted({t.task for t in common[0]})

@@ -108,3 +108,6 @@ def test_cli_refuses_runs_without_a_shared_trial(tmp_path):
     _write(tmp_path / "c", [_trial("lift_box", s, True) for s in range(1, 4)])
     r = _run(["eval-compare", str(tmp_path / "a"), str(tmp_path / "c"), str(tmp_path / "b")])
     assert r.exit_code == 2 and "share no trial" in r.output
+    _write(tmp_path / "d", [_trial("lift_box", s, True) for s in (1, 1, 2)])
+    r = _run(["eval-compare", str(tmp_path / "a"), str(tmp_path / "c"), str(tmp_path / "d")])
+    assert r.exit_code == 2 and "holds a trial twice" in r.output
