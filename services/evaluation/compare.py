@@ -129,16 +129,16 @@ def compare_many(runs: list[tuple[str, list[Trial]]]) -> dict[str, Any]:
         raise MergeError(f"{', '.join(twice)} holds a trial twice (task, seed, instruction kind): merge with eval-merge")
     order = {trial_key(t): i for i, t in enumerate(common[0])}
     common = [sorted(c, key=lambda t: order[trial_key(t)]) for c in common]
-    tasks = sorted({t.task for t in common[0]})
     base = common[0]
     rows = []
     for (name, trials), c in zip(runs, common):
-        per_task = {task: sum(t.success for t in c if t.task == task) for task in tasks}
-        rows.append({"run": name, "tasks": per_task, "successes": sum(t.success for t in c), "trials": len(c),
-                     "average_task_success": summarize(c)["average_task_success"],
+        s = summarize(c)  # its per-task counts and the results table's average
+        rows.append({"run": name, "tasks": {task: r["successes"] for task, r in s["tasks"].items()},
+                     "successes": sum(t.success for t in c), "trials": len(c),
+                     "average_task_success": s["average_task_success"],
                      "vs_baseline": paired_counts(list(zip(base, c))),
                      "not_compared": len(trials) - len(c)})
-    trials_per_task = {task: sum(t.task == task for t in base) for task in tasks}
+    trials_per_task = {task: r["trials"] for task, r in summarize(base)["tasks"].items()}
     return {"tasks": trials_per_task, "rows": rows, "baseline": runs[0][0]}
 
 
