@@ -75,7 +75,9 @@ class DataConfig:
     # "dataset": each dataset's share is weight * sqrt(frames) (the paper). "task": every task gets the
     # same share, split inside the task over the datasets that have it by weight * sqrt(frames), so
     # adding DAgger segments for some tasks does not starve the others (see services/trainer/data.py).
-    balance: Literal["dataset", "task"] = "dataset"
+    # "base": every task keeps the share it has in the first dataset alone (the demonstrations), and
+    # the other datasets split it inside the task the same way.
+    balance: Literal["dataset", "task", "base"] = "dataset"
 
 
 @dataclass
@@ -227,8 +229,8 @@ class TrainConfig:
                 raise ConfigError(f"dataset {d.name!r}: action_loss must be true or false")
         if not any(d.action_loss for d in dt.datasets):
             raise ConfigError("every dataset has action_loss: false: nothing would train the actions")
-        if dt.balance not in ("dataset", "task"):
-            raise ConfigError(f"data.balance must be 'dataset' or 'task', not {dt.balance!r}")
+        if dt.balance not in ("dataset", "task", "base"):
+            raise ConfigError(f"data.balance must be 'dataset', 'task' or 'base', not {dt.balance!r}")
         if self.recipe not in ("pretrain", "posttrain", "dagger"):
             raise ConfigError(f"recipe must be pretrain, posttrain or dagger, not {self.recipe!r}")
         if self.recipe == "dagger" and not self.init.checkpoint:

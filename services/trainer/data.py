@@ -538,8 +538,10 @@ def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache
         raise ConfigError("no dataset has usable frames: nothing to train on (see the warnings above)")
     if balance == "task":
         specs = balance_by_task(specs)
+    elif balance == "base":
+        specs = balance_by_task(specs, shares=base_task_shares(specs[0]))
     elif balance != "dataset":
-        raise ValueError(f"balance must be 'dataset' or 'task', not {balance!r}")
+        raise ValueError(f"balance must be 'dataset', 'task' or 'base', not {balance!r}")
     return specs
 
 
@@ -548,14 +550,38 @@ def _only_tasks(idx: ShardIndex, tasks: set[str]) -> ShardIndex:
     return dataclasses.replace(idx, episodes=[e for e in idx.episodes if e.task in tasks])
 
 
-def balance_by_task(specs: list[DatasetSpec]) -> list[DatasetSpec]:
-    """One dataset per (dataset, task), weighted so that every task has the same share.
+def _task_frames(spec: DatasetSpec) -> dict[str, int]:
+    """Frames (anchor frames for intervention data, as :attr:`DatasetSpec.frames`) per task."""
+    out: dict[str, int] = {}
+    for sh in spec.shards:
+        for e in sh.episodes:
+            out[e.task] = out.get(e.task, 0) + (e.num_frames if spec.segments == "all" else e.anchors)
+    return out
 
-    Inside a task the datasets that have it split its share as the paper's mixture would
+
+def base_task_shares(base: DatasetSpec) -> dict[str, float]:
+    """Each task's share of the samples that ``base`` alone would give: its share of the frames.
+
+    Why (``data.balance: base``): in session 30 fresh clean demonstrations of two tasks, added at
+    p = 0.15 to a gentle refinement, cost a third task as much as DAgger corrections did
+    (``close_laptop`` 13 -> 4 of 20). Keeping every task's share of the base demonstrations lets
+    new data of a task take part of that task's share only.
+    """
+    frames = _task_frames(base)
+    total = sum(frames.values())
+    return {t: n / total for t, n in frames.items()}
+
+
+def balance_by_task(specs: list[DatasetSpec], shares: dict[str, float] | None = None) -> list[DatasetSpec]:
+    """One dataset per (dataset, task), weighted so that each task gets its target share.
+
+    ``shares`` maps task -> share (summing to 1); None gives every task the same share. Inside a
+    task the datasets that have it split its share as the paper's mixture would
     (``weight * sqrt(frames)`` of that task's frames). Why: DAgger segments exist mostly for the
     tasks the policy fails, so a dataset-level weight on them cuts the share of the tasks it already
     does well (measured in session 8: lift_box 17/20 -> 13/20). Episodes without a task name form
     the task "". Returned weights are chosen so that ``sampling_weight`` equals the target share.
+    Raises ``ConfigError`` when a dataset holds a task that ``shares`` does not name.
     """
     parts: dict[str, list[DatasetSpec]] = {}
     for s in specs:
@@ -568,11 +594,20 @@ def balance_by_task(specs: list[DatasetSpec]) -> list[DatasetSpec]:
         for t, shards in by_task.items():
             parts.setdefault(t, []).append(DatasetSpec(f"{s.name}/{t or 'untasked'}", s.weight, s.segments, shards,
                                                      s.action_loss))
+    if shares is not None:
+        missing = sorted(t for t in parts if shares.get(t, 0.0) <= 0.0)
+        if missing:
+            from services.trainer.config import ConfigError
+
+            raise ConfigError(f"data.balance=base: task(s) {missing} are not in the first dataset "
+                             f"{specs[0].name!r}, so they have no share to keep; put the demonstrations "
+                             "of every task first, or use balance=task")
     out: list[DatasetSpec] = []
     for t in sorted(parts):
         inside = np.array([p.sampling_weight for p in parts[t]], dtype=np.float64)
+        target = 1.0 / len(parts) if shares is None else shares[t]
         for p, q in zip(parts[t], inside / inside.sum()):
-            share = float(q) / len(parts)
+            share = float(q) * target
             out.append(DatasetSpec(p.name, share / math.sqrt(p.frames), p.segments, p.shards, p.action_loss))
     return out
 

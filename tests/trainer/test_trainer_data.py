@@ -311,6 +311,27 @@ def test_task_filter_and_task_balance(tmp_path, tiny_cfg):
     assert warn.counts["empty_dataset"] == 1
 
 
+def test_base_balance_keeps_the_demonstrations_task_shares(tmp_path):
+    """balance="base": each task keeps its share of the first dataset's frames (here 3:1), the
+    segments split only their own task's share, and a task the first dataset lacks is refused."""
+    from services.trainer.config import ConfigError, DatasetConfig
+
+    demo = write_task_shard(tmp_path / "demo.tar", [("a", 60), ("a", 60), ("a", 60), ("b", 60)], 1)
+    dag = write_task_shard(tmp_path / "dag.tar", [("b", 30), ("b", 31)], 2)
+    ds = [DatasetConfig("robot", [demo], 1.0), DatasetConfig("dagger", [dag], 3.0)]
+    paths = {"robot": [demo], "dagger": [dag]}
+    bal = build_datasets(ds, paths, str(tmp_path / "idx"), balance="base")
+    p = dict(zip([s.name for s in bal], mixture_probabilities(bal)))
+    assert set(p) == {"robot/a", "robot/b", "dagger/b"}
+    assert p["robot/a"] == pytest.approx(0.75)  # what robot alone gives task a
+    assert p["robot/b"] + p["dagger/b"] == pytest.approx(0.25)
+    assert p["dagger/b"] / p["robot/b"] == pytest.approx(3.0 * math.sqrt(30 + 31) / math.sqrt(60))
+
+    other = write_task_shard(tmp_path / "other.tar", [("c", 30)], 3)
+    with pytest.raises(ConfigError, match=r"\['c'\] are not in the first dataset 'robot'"):
+        build_datasets(ds + [DatasetConfig("new", [other], 1.0)], {**paths, "new": [other]}, None, balance="base")
+
+
 def test_balance_is_validated():
     from services.trainer.config import ConfigError, load_config
 
