@@ -416,7 +416,9 @@ def dagger_round_command(
     --segments dagger=intervention``, weighting the two so that a segment frame is drawn about as
     often as a demonstration frame (each dataset's share is weight x sqrt(frames)). Few segments
     weighted up (``--weight dagger=3``, or ``--set data.balance=task``, which gives 4 segments a
-    fifth of their task) cost the tasks that worked (benchmarks/README.md, sessions 8-24)."""
+    fifth of their task) cost the tasks that worked (benchmarks/README.md, sessions 8-24);
+    ``--set data.balance=base`` keeps every task's share of the demonstrations, but in a short
+    refinement any change of the mix cost the tasks that worked (session 30)."""
     import json
     import time
     from dataclasses import asdict
