@@ -130,15 +130,15 @@ def compare_many(runs: list[tuple[str, list[Trial]]]) -> dict[str, Any]:
     order = {trial_key(t): i for i, t in enumerate(common[0])}
     common = [sorted(c, key=lambda t: order[trial_key(t)]) for c in common]
     base = common[0]
+    sums = [summarize(c) for c in common]  # per-task counts and the results table's average
     rows = []
-    for (name, trials), c in zip(runs, common):
-        s = summarize(c)  # its per-task counts and the results table's average
+    for (name, trials), c, s in zip(runs, common, sums):
         rows.append({"run": name, "tasks": {task: r["successes"] for task, r in s["tasks"].items()},
                      "successes": sum(t.success for t in c), "trials": len(c),
                      "average_task_success": s["average_task_success"],
                      "vs_baseline": paired_counts(list(zip(base, c))),
                      "not_compared": len(trials) - len(c)})
-    trials_per_task = {task: r["trials"] for task, r in summarize(base)["tasks"].items()}
+    trials_per_task = {task: r["trials"] for task, r in sums[0]["tasks"].items()}
     return {"tasks": trials_per_task, "rows": rows, "baseline": runs[0][0]}
 
 

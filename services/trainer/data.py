@@ -539,7 +539,7 @@ def build_datasets(datasets: list[Any], shard_paths: dict[str, list[str]], cache
     if balance == "task":
         specs = balance_by_task(specs)
     elif balance == "base":
-        specs = balance_by_task(specs, shares=base_task_shares(specs[0]))
+        specs = balance_by_task(specs, keep_first=True)
     elif balance != "dataset":
         raise ValueError(f"balance must be 'dataset', 'task' or 'base', not {balance!r}")
     return specs
@@ -550,41 +550,23 @@ def _only_tasks(idx: ShardIndex, tasks: set[str]) -> ShardIndex:
     return dataclasses.replace(idx, episodes=[e for e in idx.episodes if e.task in tasks])
 
 
-def _task_frames(spec: DatasetSpec) -> dict[str, int]:
-    """Frames (anchor frames for intervention data, as :attr:`DatasetSpec.frames`) per task."""
-    out: dict[str, int] = {}
-    for sh in spec.shards:
-        for e in sh.episodes:
-            out[e.task] = out.get(e.task, 0) + (e.num_frames if spec.segments == "all" else e.anchors)
-    return out
-
-
-def base_task_shares(base: DatasetSpec) -> dict[str, float]:
-    """Each task's share of the samples that ``base`` alone would give: its share of the frames.
-
-    Why (``data.balance: base``): in session 30 fresh clean demonstrations of two tasks, added at
-    p = 0.15 to a gentle refinement, cost a third task as much as DAgger corrections did
-    (``close_laptop`` 13 -> 4 of 20). Keeping every task's share of the base demonstrations lets
-    new data of a task take part of that task's share only.
-    """
-    frames = _task_frames(base)
-    total = sum(frames.values())
-    return {t: n / total for t, n in frames.items()}
-
-
-def balance_by_task(specs: list[DatasetSpec], shares: dict[str, float] | None = None) -> list[DatasetSpec]:
+def balance_by_task(specs: list[DatasetSpec], keep_first: bool = False) -> list[DatasetSpec]:
     """One dataset per (dataset, task), weighted so that each task gets its target share.
 
-    ``shares`` maps task -> share (summing to 1); None gives every task the same share. Inside a
-    task the datasets that have it split its share as the paper's mixture would
+    Every task gets the same share, or with ``keep_first`` (``data.balance: base``) the share of
+    the frames it has in ``specs[0]`` alone (the demonstrations). Why the latter: in session 30
+    fresh clean demonstrations of two tasks, added at p = 0.15, cost a third task as much as DAgger
+    corrections did; keeping the demonstrations' shares lets new data of a task take part of that
+    task's share only. Inside a task the datasets that have it split its share as the paper's mixture would
     (``weight * sqrt(frames)`` of that task's frames). Why: DAgger segments exist mostly for the
     tasks the policy fails, so a dataset-level weight on them cuts the share of the tasks it already
     does well (measured in session 8: lift_box 17/20 -> 13/20). Episodes without a task name form
     the task "". Returned weights are chosen so that ``sampling_weight`` equals the target share.
-    Raises ``ConfigError`` when a dataset holds a task that ``shares`` does not name.
+    Raises ``ConfigError`` with ``keep_first`` when a dataset holds a task ``specs[0]`` lacks.
     """
     parts: dict[str, list[DatasetSpec]] = {}
-    for s in specs:
+    first: dict[str, int] = {}  # task -> its frames in specs[0]
+    for i, s in enumerate(specs):
         by_task: dict[str, list[ShardIndex]] = {}
         for sh in s.shards:
             for t in sorted({e.task for e in sh.episodes}):
@@ -592,10 +574,12 @@ def balance_by_task(specs: list[DatasetSpec], shares: dict[str, float] | None = 
                 if sub.anchors:
                     by_task.setdefault(t, []).append(sub)
         for t, shards in by_task.items():
-            parts.setdefault(t, []).append(DatasetSpec(f"{s.name}/{t or 'untasked'}", s.weight, s.segments, shards,
-                                                     s.action_loss))
-    if shares is not None:
-        missing = sorted(t for t in parts if shares.get(t, 0.0) <= 0.0)
+            part = DatasetSpec(f"{s.name}/{t or 'untasked'}", s.weight, s.segments, shards, s.action_loss)
+            parts.setdefault(t, []).append(part)
+            if i == 0:
+                first[t] = part.frames
+    if keep_first:
+        missing = sorted(t for t in parts if t not in first)
         if missing:
             from services.trainer.config import ConfigError
 
@@ -605,7 +589,7 @@ def balance_by_task(specs: list[DatasetSpec], shares: dict[str, float] | None = 
     out: list[DatasetSpec] = []
     for t in sorted(parts):
         inside = np.array([p.sampling_weight for p in parts[t]], dtype=np.float64)
-        target = 1.0 / len(parts) if shares is None else shares[t]
+        target = first[t] / sum(first.values()) if keep_first else 1.0 / len(parts)
         for p, q in zip(parts[t], inside / inside.sum()):
             share = float(q) * target
             out.append(DatasetSpec(p.name, share / math.sqrt(p.frames), p.segments, p.shards, p.action_loss))
