@@ -171,7 +171,8 @@ def main() -> None:
             if kind == "s":
                 k = int(round(x * 30))
             elif g is None:
-                continue
+                print(f"{a.task} seed {seed}: the hand never closes in this demonstration; use --at-seconds", flush=True)
+                break
             else:
                 k = int(round(x * g))
             plan.update(handoff=k, cam=cam)
