@@ -4,8 +4,9 @@
         --task pick_up_object --per-task 5 --at 0,0.5,0.8,1.0
 
 Why: an evaluation scores whole episodes, so a policy at 0/20 says nothing about which phase it
-cannot do. Here each trial runs a *training* demonstration's seed (the exact scene the policy was
-trained on) through the evaluator's stack (cameras, RTC executor at delay 4, fingertip retargeting).
+cannot do. Here each trial runs a demonstration's seed through the evaluator's stack (cameras, RTC
+executor at delay 4, fingertip retargeting): one the policy was trained on (the exact scene), or a
+fresh one collected on held-out seeds (``egosteer teleop collect --seed 10000``).
 Until the handoff step the chunks are the demonstration's own recorded commands (what
 ``benchmarks/replay_ceiling.py`` sends); from then on the policy answers every request, conditioned
 on the prefix the replay committed. ``--at`` takes handoff points as fractions of the moment the
@@ -90,7 +91,7 @@ def install_true_xyz(model, ev) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--shards", required=True, help="the robot shards the checkpoint was trained on")
+    ap.add_argument("--shards", required=True, help="robot shards with demonstrations of the task (training ones, or fresh ones of held-out seeds)")
     ap.add_argument("--task", required=True)
     ap.add_argument("--per-task", type=int, default=5, help="successful demonstrations to probe")
     ap.add_argument("--at", default="0,0.5,0.8,1.0", help="handoffs, fractions of the demonstration's grasp step")

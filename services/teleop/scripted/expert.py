@@ -79,7 +79,7 @@ class Style:
     #: stopping (:meth:`Expert.move_via`), so the open hand is still only at the grasp. Built to test
     #: whether policies closed the hand at the hover. Sweep data did not help in session 22, nor in
     #: session 31 with the 0.1 s history: the hand still closes ~5 cm above where the operator does,
-    #: because its chunks miss by ~4 cm even open loop (benchmarks/README.md, sessions 22 and 31).
+    #: and its chunks miss by ~4 cm even open loop (benchmarks/README.md, sessions 22 and 31).
     approach: str = "hover"
 
     @classmethod
