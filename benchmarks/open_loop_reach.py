@@ -11,7 +11,9 @@ failure with small open-loop errors is compounding drift; large ones say the chu
 ``--noise-scales 0,0.5,1`` samples ``--samples`` chunks per frame from the same initial noise drawn
 once per frame, scaled (0 is the deterministic chunk, 1 the training distribution), and adds the
 error at chunk step 12 (the steps the executor runs from a chunk: 4 committed + 8 new), what
-holding still would miss there (how far the demonstration moved by step 12), and the roughness (mean norm of the wrist's second difference per step). Why: zero noise is not a typical
+holding still would miss there (how far the demonstration moved by step 12), the best of the
+``--samples`` chunks there and their spread about their mean (a demonstration inside a wide cloud
+of samples: the model is unsure; outside a narrow one: it is wrong), and the roughness (mean norm of the wrist's second difference per step). Why: zero noise is not a typical
 draw of a 1536-D Gaussian, and a chunk integrated from it can move less than any sampled one.
 
     .venv/bin/python benchmarks/open_loop_reach.py --checkpoint CK --shards 'runs/s15/heldout/*.tar'
@@ -90,16 +92,18 @@ def by_noise_scale(model, tf, cfg, asm, args, tasks: list[str], frames: list[int
                     float(np.mean(np.linalg.norm(w[:, -1] - demo[-1], axis=1))),
                     float(np.mean(np.linalg.norm(w[:, 11] - demo[11], axis=1))),
                     float(np.mean(np.linalg.norm(np.diff(w, 2, axis=1), axis=2))),
-                    float(np.linalg.norm(demo[11] - now))))  # holding still misses step 12 by this
+                    float(np.linalg.norm(demo[11] - now)),  # holding still misses step 12 by this
+                    float(np.min(np.linalg.norm(w[:, 11] - demo[11], axis=1))),
+                    float(np.mean(np.linalg.norm(w[:, 11] - w[:, 11].mean(0), axis=1)))))
     print(f"{'task':16s} {'scale':>5s} {'chunks':>6s} {'demo moved cm':>13s} {'chunk moved cm':>14s} {'end error cm':>12s}"
-          f" {'step-12 error cm':>16s} {'holding still cm':>16s} {'roughness mm':>12s}")
+          f" {'step-12 error cm':>16s} {'holding still cm':>16s} {'best of n cm':>12s} {'spread cm':>9s} {'roughness mm':>12s}")
     for task in tasks:
         for sc in scales:
             r = rows.get((task, sc))
             if r:
-                d, p, e, e12, rough, still = np.mean(r, axis=0)
+                d, p, e, e12, rough, still, best, spread = np.mean(r, axis=0)
                 print(f"{task:16s} {sc:5.2f} {len(r) * n:6d} {100 * d:13.1f} {100 * p:14.1f} {100 * e:12.1f}"
-                      f" {100 * e12:16.1f} {100 * still:16.1f} {1000 * rough:12.2f}")
+                      f" {100 * e12:16.1f} {100 * still:16.1f} {100 * best:12.1f} {100 * spread:9.1f} {1000 * rough:12.2f}")
 
 
 if __name__ == "__main__":
