@@ -114,7 +114,7 @@ def main() -> None:
 
     from services.evaluation.evaluate import EvalConfig, Evaluator
     from shared.episode import _load_npy, iter_samples
-    from shared.layout import change_frame
+    from shared.layout import CONTROL_HZ, change_frame
 
     shards = sorted(glob.glob(a.shards))
     if not shards:
@@ -142,11 +142,12 @@ def main() -> None:
             sys.exit("--oracle-xyz needs --oracle-point")
         install_true_xyz(driver.runtime.model, ev)
     plan: dict[str, object] = {}
+    horizon = driver.runtime.config.inputs.chunk_horizon
 
     def request(req, state, t):
         if req.step < plan["handoff"]:  # the demonstration's commands, prefix kept as executing
             cam = plan["cam"]
-            chunk = cam[np.minimum(np.arange(req.step, req.step + 32), len(cam) - 1)].copy()
+            chunk = cam[np.minimum(np.arange(req.step, req.step + horizon), len(cam) - 1)].copy()
             chunk[: len(req.prefix)] = req.prefix
             driver.runtime.states.add(req.step, state)  # the proprio history sees the replayed states
             driver.counts["replayed"] += 1
@@ -170,7 +171,7 @@ def main() -> None:
         g = grasp_step(action, side if side in ("left", "right") else "left")
         for kind, x in points:
             if kind == "s":
-                k = int(round(x * 30))
+                k = int(round(x * CONTROL_HZ))
             elif g is None:
                 print(f"{a.task} seed {seed}: the hand never closes in this demonstration; use --at-seconds", flush=True)
                 break
@@ -181,7 +182,7 @@ def main() -> None:
             rows.append({"seed": seed, "handoff_step": k, "at": x, "grasp_step": g, "success": tr.success,
                          "reason": tr.reason, "progress": tr.progress,
                          "closest_m": tr.extra.get("closest_approach_m")})
-            print(f"{a.task} seed {seed} handoff {x:g} (step {k}, grasp at {g}, demo {len(cam) / 30:.1f} s): "
+            print(f"{a.task} seed {seed} handoff {x:g} (step {k}, grasp at {g}, demo {len(cam) / CONTROL_HZ:.1f} s): "
                   f"{'success' if tr.success else tr.reason} progress {100 * tr.progress:.0f} %"
                   + (f" closest {100 * rows[-1]['closest_m']:.1f} cm" if rows[-1]["closest_m"] is not None else ""),
                   flush=True)
