@@ -7,8 +7,8 @@ Why: an evaluation scores whole episodes, so a policy at 0/20 says nothing about
 cannot do. Here each trial runs a demonstration's seed through the evaluator's stack (cameras, RTC
 executor at delay 4, fingertip retargeting): one the policy was trained on (the exact scene), or a
 fresh one collected on held-out seeds (``egosteer teleop collect --seed 10000``).
-Until the handoff step the chunks are the demonstration's own recorded commands (what
-``benchmarks/replay_ceiling.py`` sends); from then on the policy answers every request, conditioned
+Until the handoff step the chunks are the demonstration's own recorded commands
+(:func:`~services.teleop.policy_drivers.replay_policy`'s, as ``benchmarks/replay_ceiling.py`` sends); from then on the policy answers every request, conditioned
 on the prefix the replay committed. ``--at`` takes handoff points as fractions of the moment the
 demonstrating hand starts to close (the grasp: its thumb-index fingertip distance first falls 1.5 cm
 below its starting value) or, with ``--at-seconds``, as seconds. 0 is the plain evaluation; a
@@ -113,6 +113,7 @@ def main() -> None:
     import numpy as np
 
     from services.evaluation.evaluate import EvalConfig, Evaluator
+    from services.teleop.policy_drivers import replay_policy
     from shared.episode import _load_npy, iter_samples
     from shared.layout import CONTROL_HZ, change_frame
 
@@ -146,9 +147,7 @@ def main() -> None:
 
     def request(req, state, t):
         if req.step < plan["handoff"]:  # the demonstration's commands, prefix kept as executing
-            cam = plan["cam"]
-            chunk = cam[np.minimum(np.arange(req.step, req.step + horizon), len(cam) - 1)].copy()
-            chunk[: len(req.prefix)] = req.prefix
+            chunk = plan["replay"].fn(req.step, state, req.prefix)
             driver.runtime.states.add(req.step, state)  # the proprio history sees the replayed states
             driver.counts["replayed"] += 1
             driver._push(req.step, (req.step, chunk))
@@ -177,7 +176,7 @@ def main() -> None:
                 break
             else:
                 k = int(round(x * g))
-            plan.update(handoff=k, cam=cam)
+            plan.update(handoff=k, replay=replay_policy(cam, horizon=horizon))
             tr = ev.trial(a.task, seed)
             rows.append({"seed": seed, "handoff_step": k, "at": x, "grasp_step": g, "success": tr.success,
                          "reason": tr.reason, "progress": tr.progress,
