@@ -28,102 +28,70 @@ def build_cache(model, tf, asm, episodes, stride: int, batch_size: int = 32, tea
     the act point and its reach are the policy's own estimates, or with ``teacher`` the labels (the
     simulator's pixel and 3-D point) where a frame has them. Also returns the backbone layers cached."""
     layers = sorted(set(model.action_expert.layer_map))
-    h = model.config.inputs.chunk_horizon
-    rows: list[dict[str, torch.Tensor]] = []
-    pending: list[tuple[dict, np.ndarray, np.ndarray]] = []
+    parts: list[dict[str, torch.Tensor]] = []
+    pending: list[dict] = []
 
     def flush() -> None:
         if not pending:
             return
-        batch = tf.collate([p[0] for p in pending])
+        batch = tf.collate(pending)  # eval mode, with the targets (normalised relative actions)
+        pending.clear()
         with torch.no_grad():
             kv = model.encode(batch)
-            _, est, log_depth, keys = model._pointer_keys(kv, batch)
+            _, point, log_depth, keys = model._pointer_keys(kv, batch)
             xyz = None
             if teacher:
                 if "point_valid" not in batch:
                     raise KeyError("--teacher needs act point labels: these demonstrations have none")
                 valid = batch["point_valid"].bool()
-                est = torch.where(valid[:, None], batch["point_uv"].float(), est)
+                point = torch.where(valid[:, None], batch["point_uv"].float(), point)
                 xyz = torch.where(valid[:, None], batch["point_xyz"].float(), float("nan"))
-            reach = (model.reach_of(est, log_depth, batch, xyz, slope=model.depth_slopes(keys))
+            reach = (model.reach_of(point, log_depth, batch, xyz, slope=model.depth_slopes(keys))
                      if log_depth is not None else None)
-        pos_scale = model._pos_scale(batch)
-        for j, (_, act, mask) in enumerate(pending):
-            rows.append({
-                "keys": torch.stack([kv.keys[l][j] for l in layers]).half(),
-                "values": torch.stack([kv.values[l][j] for l in layers]).half(),
-                "key_mask": kv.key_mask[j], "next_position": kv.next_position[j],
-                "point": est[j], "reach": None if reach is None else reach[j],
-                "pos_scale": None if pos_scale is None else pos_scale[j],
-                "actions": torch.as_tensor(act, dtype=torch.float32), "action_mask": torch.as_tensor(mask),
-            })
-        pending.clear()
+        part = {"keys": torch.stack([kv.keys[l] for l in layers], 1).half(),  # (B, layers, H_kv, L, d)
+                "values": torch.stack([kv.values[l] for l in layers], 1).half(),
+                "key_mask": kv.key_mask, "next_position": kv.next_position, "point": point,
+                "reach": reach, "pos_scale": model._pos_scale(batch),
+                "actions": batch["actions"].float(), "action_mask": batch["action_mask"]}
+        parts.append({k: v for k, v in part.items() if v is not None})
 
     n_ep = 0
     for _task, le in episodes:
         n_ep += 1
         for t in range(0, len(le), stride):
-            s = asm.assemble(le, t, 0, 0)
-            item = tf(s)  # eval mode; with the targets: normalised relative actions in the camera frame of t
-            pending.append((item, np.asarray(item["actions"]), np.asarray(item["action_mask"])))
+            pending.append(tf(asm.assemble(le, t, 0, 0)))
             if len(pending) == batch_size:
                 flush()
     flush()
-    L = max(r["keys"].shape[2] for r in rows)
+    L = max(p["key_mask"].shape[1] for p in parts)
 
-    def pad(t: torch.Tensor, dim: int, value=0) -> torch.Tensor:
-        n = L - t.shape[dim]
-        if n == 0:
-            return t
-        shape = list(t.shape)
-        shape[dim] = n
-        return torch.cat([t, torch.full(shape, value, dtype=t.dtype)], dim=dim)
+    def padded(p: dict[str, torch.Tensor], k: str) -> torch.Tensor:  # prompts are right-padded per batch
+        v, dim = p[k], {"keys": 3, "values": 3, "key_mask": 1}.get(k)
+        if dim is None or v.shape[dim] == L:
+            return v
+        return torch.nn.functional.pad(v, (0, 0) * (v.ndim - 1 - dim) + (0, L - v.shape[dim]))
 
-    out = {
-        "keys": torch.stack([pad(r["keys"], 2) for r in rows]),
-        "values": torch.stack([pad(r["values"], 2) for r in rows]),
-        "key_mask": torch.stack([pad(r["key_mask"], 0, False) for r in rows]),
-        "next_position": torch.stack([r["next_position"] for r in rows]),
-        "point": torch.stack([r["point"] for r in rows]),
-        "actions": torch.stack([r["actions"] for r in rows]),
-        "action_mask": torch.stack([r["action_mask"] for r in rows]),
-    }
-    if rows[0]["reach"] is not None:
-        out["reach"] = torch.stack([r["reach"] for r in rows])
-    if rows[0]["pos_scale"] is not None:
-        out["pos_scale"] = torch.stack([r["pos_scale"] for r in rows])
-    assert out["actions"].shape[1] == h
-    print(f"cache: {len(rows)} frames of {n_ep} episodes, prompt {L} tokens, "
+    out = {k: torch.cat([padded(p, k) for p in parts]) for k in parts[0]}
+    print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {L} tokens, "
           f"{sum(v.numel() * v.element_size() for v in out.values()) / 2**20:.0f} MiB")
     return out, layers
 
 
 def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: torch.Tensor,
                 gen: torch.Generator) -> torch.Tensor:
-    """The trainer's L_CFM (``num_noise_samples`` draws, RTC prefix out of the loss) on cached rows."""
+    """The trainer's L_CFM (:meth:`EgoSteerPolicy.expert_cfm_loss`) on cached rows, RTC delay drawn."""
     from services.policy.model.backbone import BackboneOutput
-    from services.policy.model.flow import cfm_loss, rtc_noisy_inputs, sample_delay, sample_eta
+    from services.policy.model.flow import sample_delay
 
-    fcfg = model.config.flow
-    n = fcfg.num_noise_samples
-    rep = lambda t: None if t is None else t[idx].repeat_interleave(n, dim=0)  # noqa: E731
-    ks, vs = cache["keys"][idx].float(), cache["values"][idx].float()
-    full_k = [None] * (max(layers) + 1)
-    full_v = [None] * (max(layers) + 1)
+    keys, values = [None] * (max(layers) + 1), [None] * (max(layers) + 1)
     for i, l in enumerate(layers):
-        full_k[l] = ks[:, i].repeat_interleave(n, dim=0)
-        full_v[l] = vs[:, i].repeat_interleave(n, dim=0)
-    kv = BackboneOutput(keys=full_k, values=full_v, key_mask=rep(cache["key_mask"]),
-                        next_position=rep(cache["next_position"]))
-    a_n = rep(cache["actions"])
-    Bn = a_n.shape[0]
-    d_n = sample_delay(Bn, fcfg.train_max_delay, generator=gen)
-    noise = torch.randn(a_n.shape, generator=gen)
-    eta = sample_eta((Bn,), fcfg, generator=gen)
-    x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
-    v = model.action_expert(x, eta_tok, kv, rep(cache["point"]), rep(cache.get("reach")), rep(cache.get("pos_scale")))
-    return cfm_loss(v, a_n, noise, suffix, rep(cache["action_mask"]), model._cfm_dim_weights())
+        keys[l], values[l] = cache["keys"][idx, i].float(), cache["values"][idx, i].float()
+    kv = BackboneOutput(keys=keys, values=values, key_mask=cache["key_mask"][idx],
+                        next_position=cache["next_position"][idx])
+    get = lambda k: cache[k][idx] if k in cache else None  # noqa: E731
+    delay = sample_delay(len(idx), model.config.flow.train_max_delay, generator=gen)
+    return model.expert_cfm_loss(kv, cache["actions"][idx], delay, get("point"), get("reach"), get("pos_scale"),
+                                 cache["action_mask"][idx], generator=gen)
 
 
 def main() -> None:

@@ -49,8 +49,8 @@ class BackboneOutput:
             return self
         r = lambda t: t.repeat_interleave(n, dim=0)  # noqa: E731
         return BackboneOutput(
-            keys=[r(k) for k in self.keys],
-            values=[r(v) for v in self.values],
+            keys=[None if k is None else r(k) for k in self.keys],  # None: a layer no expert reads
+            values=[None if v is None else r(v) for v in self.values],
             key_mask=r(self.key_mask),
             next_position=r(self.next_position),
             hidden_states=None,

@@ -284,26 +284,9 @@ class EgoSteerPolicy(nn.Module):
         if delay is None:
             delay = sample_delay(B, fcfg.train_max_delay, device=actions.device, generator=generator)
         delay = delay.to(actions.device).long()
-        n = fcfg.num_noise_samples
         point, reach, l_point, point_metrics = self._training_point(kv, batch, generator)
-        kv_n = kv.repeat_interleave(n)
-        a_n = actions.repeat_interleave(n, dim=0)
-        d_n = delay.repeat_interleave(n, dim=0)
-        noise = torch.randn(a_n.shape, device=a_n.device, generator=generator, dtype=a_n.dtype)
-        eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
-        x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
-        rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
-        if fcfg.slow_prefix_p > 0 and self.training:
-            if "action_hold" not in batch:
-                raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (this config's transform adds it)")
-            x = slow_prefix(x, ~suffix, rep(batch["action_hold"].to(x.device, x.dtype)), fcfg.slow_prefix_p, generator)
-        pos_scale = rep(self._pos_scale(batch))
-        if fcfg.prefix_drift_p > 0 and self.training:
-            x = drift_prefix(x, ~suffix, pos_scale, fcfg.prefix_drift_p, fcfg.prefix_drift_m, generator)
-        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), pos_scale)
-        mask = batch.get("action_mask")
-        mask_n = mask.to(a_n.device).repeat_interleave(n, dim=0) if mask is not None else None
-        l_cfm = cfm_loss(v, a_n, noise, suffix, mask_n, self._cfm_dim_weights())
+        l_cfm = self.expert_cfm_loss(kv, actions, delay, point, reach, self._pos_scale(batch), batch.get("action_mask"),
+                                     batch.get("action_hold"), generator)
 
         l_wm = None
         if self.world_model is not None:
@@ -326,6 +309,34 @@ class EgoSteerPolicy(nn.Module):
             metrics["loss/wm"] = float(l_wm.detach())
         metrics["delay/mean"] = float(delay.float().mean())
         return LossOutput(loss=total, cfm=l_cfm, wm=l_wm, metrics=metrics)
+
+    def expert_cfm_loss(self, kv: BackboneOutput, actions: torch.Tensor, delay: torch.Tensor,
+                        point: torch.Tensor | None, reach: torch.Tensor | None, pos_scale: torch.Tensor | None,
+                        mask: torch.Tensor | None = None, action_hold: torch.Tensor | None = None,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """L_CFM of the action expert alone on a backbone pass ``kv``: ``num_noise_samples`` draws per
+        sample, the RTC prefix of ``delay`` steps clean and out of the loss. Separate from
+        :meth:`compute_loss` so that the expert can train on a cached prefix (``benchmarks/expert_refit.py``)."""
+        fcfg = self.config.flow
+        n = fcfg.num_noise_samples
+        B = actions.shape[0]
+        kv_n = kv.repeat_interleave(n)
+        a_n = actions.repeat_interleave(n, dim=0)
+        d_n = delay.repeat_interleave(n, dim=0)
+        noise = torch.randn(a_n.shape, device=a_n.device, generator=generator, dtype=a_n.dtype)
+        eta = sample_eta((B * n,), fcfg, device=a_n.device, generator=generator).to(a_n.dtype)
+        x, eta_tok, suffix = rtc_noisy_inputs(a_n, noise, eta, d_n)
+        rep = lambda t: None if t is None else t.repeat_interleave(n, dim=0)  # noqa: E731
+        if fcfg.slow_prefix_p > 0 and self.training:
+            if action_hold is None:
+                raise KeyError("flow.slow_prefix_p needs 'action_hold' in the batch (this config's transform adds it)")
+            x = slow_prefix(x, ~suffix, rep(action_hold.to(x.device, x.dtype)), fcfg.slow_prefix_p, generator)
+        pos_scale = rep(pos_scale)
+        if fcfg.prefix_drift_p > 0 and self.training:
+            x = drift_prefix(x, ~suffix, pos_scale, fcfg.prefix_drift_p, fcfg.prefix_drift_m, generator)
+        v = self.action_expert(x, eta_tok, kv_n, rep(point), rep(reach), pos_scale)
+        mask_n = rep(mask.to(a_n.device)) if mask is not None else None
+        return cfm_loss(v, a_n, noise, suffix, mask_n, self._cfm_dim_weights())
 
     def _cfm_dim_weights(self) -> torch.Tensor | None:
         w = self.config.flow.wrist_pos_weight
