@@ -378,7 +378,7 @@ class EgoSteerPolicy(nn.Module):
         ce = torch.nn.functional.cross_entropy(logits[valid], target)
         loss = ap.loss_weight * ce
         acc = (logits[valid].argmax(1) == target).float().mean()
-        err = (est[valid] - uv[valid]).norm(dim=1).mean()
+        err = (est[valid] - uv[valid]).detach().norm(dim=1).mean()
         metrics = {"loss/act_point": float(ce.detach()), "act_point/acc": float(acc), "act_point/err": float(err)}
         if self.point_offset is not None:  # regressed at the labelled cell, whatever the pointer chose
             at = keys[valid].gather(1, target[:, None, None].expand(-1, 1, keys.shape[-1])).squeeze(1)
