@@ -108,6 +108,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(0)
     model, tf, cfg, asm = load_policy(args.checkpoint)
+    fl = model.config.flow
+    if fl.slow_prefix_p > 0 or fl.prefix_drift_p > 0:  # train-mode augmentations the cache cannot replay
+        raise SystemExit(f"{args.checkpoint}: flow.slow_prefix_p={fl.slow_prefix_p} / prefix_drift_p={fl.prefix_drift_p}: "
+                         "the refit trains with the model in eval mode and caches no action_hold; set them to 0")
     t0 = time.perf_counter()
     cache, layers = build_cache(model, tf, asm, demo_episodes(args.shards, args.tasks.split(","),
                                                               tuple(cfg.inputs.cameras)), args.stride,
