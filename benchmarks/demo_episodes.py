@@ -32,17 +32,19 @@ def load_policy(checkpoint: str) -> tuple[Any, Any, Any, Any]:
 
 
 def demo_episodes(pattern: str, tasks: list[str] | None, cameras: tuple[str, ...],
-                  per_task: int | None = None) -> Iterator[tuple[str, Any]]:
-    """(task, LoadedEpisode) for the shards matching ``pattern``, at most ``per_task`` per task."""
+                  per_task: int | None = None, index_only: bool = False) -> Iterator[tuple[str, Any]]:
+    """(task, LoadedEpisode) for the shards matching ``pattern`` (one glob, or several joined by
+    commas), at most ``per_task`` per task; with ``index_only`` (task, index entry), nothing decoded."""
     from services.trainer.episodes import index_shard, load_episode
 
     seen: dict[str, int] = defaultdict(int)
-    for shard in sorted(glob.glob(pattern)):
+    shards = sorted({s for p in pattern.split(",") if p for s in glob.glob(p)})
+    for shard in shards:
         for entry in index_shard(shard).episodes:
             if (tasks is not None and entry.task not in tasks) or (per_task is not None and seen[entry.task] >= per_task):
                 continue
             seen[entry.task] += 1
-            yield entry.task, load_episode(shard, entry, cameras)
+            yield entry.task, (entry if index_only else load_episode(shard, entry, cameras))
 
 
 def instructed_wrist(le: Any) -> slice:

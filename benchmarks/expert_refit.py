@@ -11,10 +11,16 @@ expert next to the unchanged backbone, ready for ``open_loop_reach.py`` and ``eg
 
     .venv/bin/python benchmarks/expert_refit.py --checkpoint CK --shards 'runs/s32/C_pick/*.tar' \\
         --tasks pick_up_object --steps 3000 --out runs/s32/refit
+
+With ``--dagger-shards`` a DAgger round's intervention segments join the demonstrations (the
+backbone stays frozen, so they cannot cost the pointer or the tasks the round never touched, as
+whole-model refinements did); ``--cache FILE`` keeps the cache for the next refit of the same data.
 """
 
 from __future__ import annotations
 
+import glob
+import itertools
 import time
 from pathlib import Path
 
@@ -56,9 +62,10 @@ def build_cache(model, tf, asm, episodes, stride: int, batch_size: int = 32, tea
         parts.append({k: v for k, v in part.items() if v is not None})
 
     n_ep = 0
-    for _task, le in episodes:
+    for item in episodes:  # (task, episode) at ``stride``, or (task, episode, its own stride)
+        le, ep_stride = item[1], (item[2] if len(item) > 2 else stride)
         n_ep += 1
-        for t in range(0, len(le), stride):
+        for t in range(0, len(le), ep_stride):
             pending.append(tf(asm.assemble(le, t, 0, 0)))
             if len(pending) == batch_size:
                 flush()
@@ -104,6 +111,13 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--teacher", action="store_true",
                     help="condition on the labelled act point and 3-D reach (evaluate with --oracle-point --oracle-xyz)")
+    ap.add_argument("--dagger-shards", default=None,
+                    help="also cache these shards (DAgger intervention segments: one episode per segment) at --dagger-stride")
+    ap.add_argument("--dagger-stride", type=int, default=1,
+                    help="cache every n-th frame of the --dagger-shards episodes (1: every frame, so the few corrections weigh more)")
+    ap.add_argument("--cache", default=None,
+                    help="a .pt file: reuse the cache saved there by a run with the same checkpoint, shards, tasks, "
+                         "strides and --teacher (a mismatch is refused); else build it and save it there")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
@@ -113,10 +127,34 @@ def main() -> None:
         raise SystemExit(f"{args.checkpoint}: flow.slow_prefix_p={fl.slow_prefix_p} / prefix_drift_p={fl.prefix_drift_p}: "
                          "the refit trains with the model in eval mode and caches no action_hold; set them to 0")
     t0 = time.perf_counter()
-    cache, layers = build_cache(model, tf, asm, demo_episodes(args.shards, args.tasks.split(","),
-                                                              tuple(cfg.inputs.cameras)), args.stride,
-                                teacher=args.teacher)
-    print(f"cache built in {time.perf_counter() - t0:.0f} s")
+    tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
+    episodes = ((task, le, args.stride) for task, le in demo_episodes(args.shards, tasks, cams))
+    if args.dagger_shards:
+        n_seg = sum(1 for _ in demo_episodes(args.dagger_shards, tasks, cams, index_only=True))
+        if n_seg == 0:
+            raise SystemExit(f"--dagger-shards {args.dagger_shards!r}: no episodes of {args.tasks} there")
+        print(f"{n_seg} DAgger segments from {args.dagger_shards} at stride {args.dagger_stride}")
+        seg = ((task, le, args.dagger_stride) for task, le in demo_episodes(args.dagger_shards, tasks, cams))
+        episodes = itertools.chain(episodes, seg)
+    files = lambda pattern: sorted({str(Path(f).resolve()) for p in (pattern or "").split(",") if p  # noqa: E731
+                                    for f in glob.glob(p)})
+    key = {"checkpoint": str(Path(args.checkpoint).resolve()), "shards": files(args.shards), "tasks": args.tasks,
+           "stride": args.stride, "teacher": args.teacher, "dagger_shards": files(args.dagger_shards),
+           "dagger_stride": args.dagger_stride if args.dagger_shards else None}
+    saved = torch.load(args.cache, weights_only=True, mmap=True) if args.cache and Path(args.cache).exists() else None
+    if saved is not None and saved["key"] != key:
+        diff = sorted(k for k in key if saved["key"].get(k) != key[k])
+        raise SystemExit(f"--cache {args.cache} was built with other {', '.join(diff)} "
+                         f"({ {k: saved['key'].get(k) for k in diff} }): give another path")
+    if saved is not None:
+        cache, layers = saved["cache"], list(saved["layers"])
+        print(f"cache: {len(cache['actions'])} frames loaded from {args.cache} in {time.perf_counter() - t0:.0f} s")
+    else:
+        cache, layers = build_cache(model, tf, asm, episodes, args.stride, teacher=args.teacher)
+        print(f"cache built in {time.perf_counter() - t0:.0f} s")
+        if args.cache:
+            torch.save({"key": key, "cache": cache, "layers": layers}, args.cache)
+            print(f"cache saved to {args.cache}")
     N = cache["actions"].shape[0]
     expert = model.action_expert
     expert.train()
@@ -144,7 +182,9 @@ def main() -> None:
     out = save_checkpoint(Path(args.out), model, tf, include_world_model=False, overwrite=True,
                           metadata={"expert_refit": {"from": args.checkpoint, "shards": args.shards, "steps": args.steps,
                                                      "batch_size": args.batch_size, "lr": args.lr, "frames": N,
-                                                     "teacher": args.teacher}})
+                                                     "teacher": args.teacher, "stride": args.stride,
+                                                     "dagger_shards": args.dagger_shards,
+                                                     "dagger_stride": args.dagger_stride}})
     print(f"wrote {out}")
 
 
