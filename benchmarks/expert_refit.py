@@ -136,9 +136,13 @@ def main() -> None:
         print(f"{n_seg} DAgger segments from {args.dagger_shards} at stride {args.dagger_stride}")
         seg = ((task, le, args.dagger_stride) for task, le in demo_episodes(args.dagger_shards, tasks, cams))
         episodes = itertools.chain(episodes, seg)
-    files = lambda pattern: sorted({str(Path(f).resolve()) for p in (pattern or "").split(",") if p  # noqa: E731
-                                    for f in glob.glob(p)})
-    key = {"checkpoint": str(Path(args.checkpoint).resolve()), "shards": files(args.shards), "tasks": args.tasks,
+    def stamp(f: Path) -> list:  # a file rewritten under the same name must not reuse an old cache
+        st = f.stat()
+        return [str(f.resolve()), st.st_size, st.st_mtime_ns]
+
+    files = lambda pattern: sorted(stamp(Path(f)) for f in {f for p in (pattern or "").split(",") if p  # noqa: E731
+                                                           for f in glob.glob(p)})
+    key = {"checkpoint": stamp(Path(args.checkpoint) / "model.safetensors"), "shards": files(args.shards), "tasks": args.tasks,
            "stride": args.stride, "teacher": args.teacher, "dagger_shards": files(args.dagger_shards),
            "dagger_stride": args.dagger_stride if args.dagger_shards else None}
     saved = torch.load(args.cache, weights_only=True, mmap=True) if args.cache and Path(args.cache).exists() else None
