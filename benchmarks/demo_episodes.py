@@ -31,6 +31,11 @@ def load_policy(checkpoint: str) -> tuple[Any, Any, Any, Any]:
     return ck.model.eval(), ck.transform, ck.config, SampleAssembler(ck.config)
 
 
+def shard_files(pattern: str | None) -> list[str]:
+    """The shard files of one glob, or of several joined by commas, sorted and without repeats."""
+    return sorted({f for p in (pattern or "").split(",") if p for f in glob.glob(p)})
+
+
 def demo_episodes(pattern: str, tasks: list[str] | None, cameras: tuple[str, ...],
                   per_task: int | None = None, index_only: bool = False) -> Iterator[tuple[str, Any]]:
     """(task, LoadedEpisode) for the shards matching ``pattern`` (one glob, or several joined by
@@ -38,8 +43,7 @@ def demo_episodes(pattern: str, tasks: list[str] | None, cameras: tuple[str, ...
     from services.trainer.episodes import index_shard, load_episode
 
     seen: dict[str, int] = defaultdict(int)
-    shards = sorted({s for p in pattern.split(",") if p for s in glob.glob(p)})
-    for shard in shards:
+    for shard in shard_files(pattern):
         for entry in index_shard(shard).episodes:
             if (tasks is not None and entry.task not in tasks) or (per_task is not None and seen[entry.task] >= per_task):
                 continue

@@ -19,18 +19,19 @@ whole-model refinements did); ``--cache FILE`` keeps the cache for the next refi
 
 from __future__ import annotations
 
-import glob
 import itertools
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 
-def build_cache(model, tf, asm, episodes, stride: int, batch_size: int = 32, teacher: bool = False
+def build_cache(model, tf, asm, episodes: Iterable[tuple[Any, int]], batch_size: int = 32, teacher: bool = False
                 ) -> tuple[dict[str, torch.Tensor], list[int]]:
-    """The expert's inputs for every ``stride``-th frame of the episodes, padded to one prompt length;
+    """The expert's inputs for every ``stride``-th frame of each (episode, stride), padded to one prompt length;
     the act point and its reach are the policy's own estimates, or with ``teacher`` the labels (the
     simulator's pixel and 3-D point) where a frame has them. Also returns the backbone layers cached."""
     layers = sorted(set(model.action_expert.layer_map))
@@ -62,10 +63,9 @@ def build_cache(model, tf, asm, episodes, stride: int, batch_size: int = 32, tea
         parts.append({k: v for k, v in part.items() if v is not None})
 
     n_ep = 0
-    for item in episodes:  # (task, episode) at ``stride``, or (task, episode, its own stride)
-        le, ep_stride = item[1], (item[2] if len(item) > 2 else stride)
+    for le, stride in episodes:
         n_ep += 1
-        for t in range(0, len(le), ep_stride):
+        for t in range(0, len(le), stride):
             pending.append(tf(asm.assemble(le, t, 0, 0)))
             if len(pending) == batch_size:
                 flush()
@@ -82,6 +82,41 @@ def build_cache(model, tf, asm, episodes, stride: int, batch_size: int = 32, tea
     print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {L} tokens, "
           f"{sum(v.numel() * v.element_size() for v in out.values()) / 2**20:.0f} MiB")
     return out, layers
+
+
+def cache_key(args: Any) -> dict[str, Any]:
+    """What a saved cache was built from: the weights and every shard file stamped (path, size,
+    mtime), so that a file rewritten under the same name is not served an old cache."""
+    from demo_episodes import shard_files
+
+    def stamp(f: str | Path) -> list:
+        st = Path(f).stat()
+        return [str(Path(f).resolve()), st.st_size, st.st_mtime_ns]
+
+    return {"checkpoint": stamp(Path(args.checkpoint) / "model.safetensors"),
+            "shards": [stamp(f) for f in shard_files(args.shards)], "tasks": args.tasks, "stride": args.stride,
+            "teacher": args.teacher, "dagger_shards": [stamp(f) for f in shard_files(args.dagger_shards)],
+            "dagger_stride": args.dagger_stride if args.dagger_shards else None}
+
+
+def load_or_build(path: str | None, key: dict[str, Any], build: Callable[[], tuple[dict, list[int]]]
+                  ) -> tuple[dict[str, torch.Tensor], list[int]]:
+    """The cache saved at ``path`` for the same ``key`` (memory-mapped), else ``build()``, saved there."""
+    t0 = time.perf_counter()
+    if path and Path(path).exists():
+        saved = torch.load(path, weights_only=True, mmap=True)
+        if saved["key"] != key:
+            diff = sorted(k for k in key if saved["key"].get(k) != key[k])
+            raise SystemExit(f"--cache {path} was built with other {', '.join(diff)} "
+                             f"({ {k: saved['key'].get(k) for k in diff} }): give another path")
+        print(f"cache: {len(saved['cache']['actions'])} frames loaded from {path} in {time.perf_counter() - t0:.0f} s")
+        return saved["cache"], list(saved["layers"])
+    cache, layers = build()
+    print(f"cache built in {time.perf_counter() - t0:.0f} s")
+    if path:
+        torch.save({"key": key, "cache": cache, "layers": layers}, path)
+        print(f"cache saved to {path}")
+    return cache, layers
 
 
 def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: torch.Tensor,
@@ -126,39 +161,17 @@ def main() -> None:
     if fl.slow_prefix_p > 0 or fl.prefix_drift_p > 0:  # train-mode augmentations the cache cannot replay
         raise SystemExit(f"{args.checkpoint}: flow.slow_prefix_p={fl.slow_prefix_p} / prefix_drift_p={fl.prefix_drift_p}: "
                          "the refit trains with the model in eval mode and caches no action_hold; set them to 0")
-    t0 = time.perf_counter()
     tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
-    episodes = ((task, le, args.stride) for task, le in demo_episodes(args.shards, tasks, cams))
-    if args.dagger_shards:
+    episodes = ((le, args.stride) for _, le in demo_episodes(args.shards, tasks, cams))
+    if args.dagger_shards:  # counted from the shard indexes first: an empty glob fails now, not after the build
         n_seg = sum(1 for _ in demo_episodes(args.dagger_shards, tasks, cams, index_only=True))
         if n_seg == 0:
             raise SystemExit(f"--dagger-shards {args.dagger_shards!r}: no episodes of {args.tasks} there")
         print(f"{n_seg} DAgger segments from {args.dagger_shards} at stride {args.dagger_stride}")
-        seg = ((task, le, args.dagger_stride) for task, le in demo_episodes(args.dagger_shards, tasks, cams))
+        seg = ((le, args.dagger_stride) for _, le in demo_episodes(args.dagger_shards, tasks, cams))
         episodes = itertools.chain(episodes, seg)
-    def stamp(f: Path) -> list:  # a file rewritten under the same name must not reuse an old cache
-        st = f.stat()
-        return [str(f.resolve()), st.st_size, st.st_mtime_ns]
-
-    files = lambda pattern: sorted(stamp(Path(f)) for f in {f for p in (pattern or "").split(",") if p  # noqa: E731
-                                                           for f in glob.glob(p)})
-    key = {"checkpoint": stamp(Path(args.checkpoint) / "model.safetensors"), "shards": files(args.shards), "tasks": args.tasks,
-           "stride": args.stride, "teacher": args.teacher, "dagger_shards": files(args.dagger_shards),
-           "dagger_stride": args.dagger_stride if args.dagger_shards else None}
-    saved = torch.load(args.cache, weights_only=True, mmap=True) if args.cache and Path(args.cache).exists() else None
-    if saved is not None and saved["key"] != key:
-        diff = sorted(k for k in key if saved["key"].get(k) != key[k])
-        raise SystemExit(f"--cache {args.cache} was built with other {', '.join(diff)} "
-                         f"({ {k: saved['key'].get(k) for k in diff} }): give another path")
-    if saved is not None:
-        cache, layers = saved["cache"], list(saved["layers"])
-        print(f"cache: {len(cache['actions'])} frames loaded from {args.cache} in {time.perf_counter() - t0:.0f} s")
-    else:
-        cache, layers = build_cache(model, tf, asm, episodes, args.stride, teacher=args.teacher)
-        print(f"cache built in {time.perf_counter() - t0:.0f} s")
-        if args.cache:
-            torch.save({"key": key, "cache": cache, "layers": layers}, args.cache)
-            print(f"cache saved to {args.cache}")
+    cache, layers = load_or_build(args.cache, cache_key(args),
+                                  lambda: build_cache(model, tf, asm, episodes, teacher=args.teacher))
     N = cache["actions"].shape[0]
     expert = model.action_expert
     expert.train()
@@ -188,7 +201,7 @@ def main() -> None:
                                                      "batch_size": args.batch_size, "lr": args.lr, "frames": N,
                                                      "teacher": args.teacher, "stride": args.stride,
                                                      "dagger_shards": args.dagger_shards,
-                                                     "dagger_stride": args.dagger_stride}})
+                                                     "dagger_stride": args.dagger_stride if args.dagger_shards else None}})
     print(f"wrote {out}")
 
 
