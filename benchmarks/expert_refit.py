@@ -29,11 +29,12 @@ import numpy as np
 import torch
 
 
-def build_cache(model, tf, asm, episodes: Iterable[tuple[Any, int]], batch_size: int = 32, teacher: bool = False
-                ) -> tuple[dict[str, torch.Tensor], list[int]]:
-    """The expert's inputs for every ``stride``-th frame of each (episode, stride), padded to one prompt length;
+def build_cache(model, tf, asm, episodes: Iterable[tuple[str, Any, int]], batch_size: int = 32, teacher: bool = False,
+                tasks: list[str] | None = None) -> tuple[dict[str, torch.Tensor], list[int]]:
+    """The expert's inputs for every ``stride``-th frame of each (task, episode, stride), padded to one prompt length;
     the act point and its reach are the policy's own estimates, or with ``teacher`` the labels (the
-    simulator's pixel and 3-D point) where a frame has them. Also returns the backbone layers cached."""
+    simulator's pixel and 3-D point) where a frame has them; ``task`` is each row's index in ``tasks``
+    (-1 when not listed). Also returns the backbone layers cached."""
     layers = sorted(set(model.action_expert.layer_map))
     parts: list[dict[str, torch.Tensor]] = []
     pending: list[dict] = []
@@ -62,11 +63,12 @@ def build_cache(model, tf, asm, episodes: Iterable[tuple[Any, int]], batch_size:
                 "actions": batch["actions"].float(), "action_mask": batch["action_mask"]}
         parts.append({k: v for k, v in part.items() if v is not None})
 
-    n_ep = 0
-    for le, stride in episodes:
+    n_ep, row_task = 0, []
+    for task, le, stride in episodes:
         n_ep += 1
         for t in range(0, len(le), stride):
             pending.append(tf(asm.assemble(le, t, 0, 0)))
+            row_task.append(tasks.index(task) if tasks and task in tasks else -1)
             if len(pending) == batch_size:
                 flush()
     flush()
@@ -79,6 +81,7 @@ def build_cache(model, tf, asm, episodes: Iterable[tuple[Any, int]], batch_size:
         return torch.nn.functional.pad(v, (0, 0) * (v.ndim - 1 - dim) + (0, L - v.shape[dim]))
 
     out = {k: torch.cat([padded(p, k) for p in parts]) for k in parts[0]}
+    out["task"] = torch.tensor(row_task, dtype=torch.int16)
     print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {L} tokens, "
           f"{sum(v.numel() * v.element_size() for v in out.values()) / 2**20:.0f} MiB")
     return out, layers
@@ -136,6 +139,28 @@ def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: t
                                  cache["action_mask"][idx], generator=gen)
 
 
+def row_weights(cache: dict[str, torch.Tensor], tasks: list[str], spec: str) -> torch.Tensor | None:
+    """(N,) sampling weight of every cached row from ``--task-weights`` ('task=w,...'), or None (uniform)."""
+    if not spec:
+        return None
+    if "task" not in cache:
+        raise SystemExit("--task-weights: this cache has no per-row task (built by an older expert_refit.py); rebuild it")
+    w = torch.ones(len(tasks))
+    for item in spec.split(","):
+        name, _, value = item.partition("=")
+        if name not in tasks:
+            raise SystemExit(f"--task-weights: {name!r} is not one of --tasks {tasks}")
+        try:
+            w[tasks.index(name)] = float(value)
+        except ValueError:
+            raise SystemExit(f"--task-weights: {item!r} is not task=weight") from None
+    task = cache["task"].long()
+    out = torch.where(task >= 0, w[task.clamp_min(0)], torch.ones(()))
+    share = {t: float(out[task == i].sum() / out.sum()) for i, t in enumerate(tasks)}
+    print("draws per task: " + ", ".join(f"{t} {100 * v:.0f} %" for t, v in share.items()))
+    return out
+
+
 def main() -> None:
     from demo_episodes import demo_episodes, demo_parser, load_policy
 
@@ -153,6 +178,8 @@ def main() -> None:
     ap.add_argument("--cache", default=None,
                     help="a .pt file: reuse the cache saved there by a run with the same checkpoint, shards, tasks, "
                          "strides and --teacher (a mismatch is refused); else build it and save it there")
+    ap.add_argument("--task-weights", default="",
+                    help="draw rows of these tasks this many times as often, e.g. 'pick_up_object=3,ball_in_bucket=3'")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
@@ -162,17 +189,18 @@ def main() -> None:
         raise SystemExit(f"{args.checkpoint}: flow.slow_prefix_p={fl.slow_prefix_p} / prefix_drift_p={fl.prefix_drift_p}: "
                          "the refit trains with the model in eval mode and caches no action_hold; set them to 0")
     tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
-    episodes = ((le, args.stride) for _, le in demo_episodes(args.shards, tasks, cams))
+    episodes = ((task, le, args.stride) for task, le in demo_episodes(args.shards, tasks, cams))
     if args.dagger_shards:  # counted from the shard indexes first: an empty glob fails now, not after the build
         n_seg = sum(1 for _ in demo_episodes(args.dagger_shards, tasks, cams, index_only=True))
         if n_seg == 0:
             raise SystemExit(f"--dagger-shards {args.dagger_shards!r}: no episodes of {args.tasks} there")
         print(f"{n_seg} DAgger segments from {args.dagger_shards} at stride {args.dagger_stride}")
-        seg = ((le, args.dagger_stride) for _, le in demo_episodes(args.dagger_shards, tasks, cams))
+        seg = ((task, le, args.dagger_stride) for task, le in demo_episodes(args.dagger_shards, tasks, cams))
         episodes = itertools.chain(episodes, seg)
     cache, layers = load_or_build(args.cache, cache_key(args),
-                                  lambda: build_cache(model, tf, asm, episodes, teacher=args.teacher))
+                                  lambda: build_cache(model, tf, asm, episodes, teacher=args.teacher, tasks=tasks))
     N = cache["actions"].shape[0]
+    weights = row_weights(cache, tasks, args.task_weights)
     expert = model.action_expert
     expert.train()
     opt = torch.optim.AdamW(expert.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=1e-4)
@@ -181,7 +209,8 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     t0, run = time.perf_counter(), []
     for step in range(args.steps):
-        idx = torch.randint(0, N, (args.batch_size,), generator=gen)
+        idx = (torch.randint(0, N, (args.batch_size,), generator=gen) if weights is None
+               else torch.multinomial(weights, args.batch_size, replacement=True, generator=gen))
         loss = expert_loss(model, cache, layers, idx, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -200,6 +229,7 @@ def main() -> None:
                           metadata={"expert_refit": {"from": args.checkpoint, "shards": args.shards, "steps": args.steps,
                                                      "batch_size": args.batch_size, "lr": args.lr, "frames": N,
                                                      "teacher": args.teacher, "stride": args.stride,
+                                                     "task_weights": args.task_weights,
                                                      "dagger_shards": args.dagger_shards,
                                                      "dagger_stride": args.dagger_stride if args.dagger_shards else None}})
     print(f"wrote {out}")
