@@ -175,6 +175,69 @@ def errors(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], rows: np
     return np.concatenate(px), np.concatenate(cm)
 
 
+def report(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], tags: np.ndarray, w: int, h: int
+           ) -> dict[str, dict[str, float]]:
+    """Print and return, per held-out group (and a fixed draw of 1024 training samples), the pointer's
+    error before and after: mean px, share within 8 px, median 3-D cm."""
+    train = np.flatnonzero(np.char.startswith(tags, "train/"))
+    rows: dict[str, dict[str, float]] = {}
+    groups = [g for g in sorted(set(tags)) if not g.startswith("train/")]
+    if len(train):
+        groups.append("train")
+    for group in groups:
+        if group == "train":
+            r = train[np.random.default_rng(1).permutation(len(train))[:1024]]
+        else:
+            r = np.flatnonzero(tags == group)
+        (b, b3), (a, a3) = errors(model, pc, cache, r, w, h, before=True), errors(model, pc, cache, r, w, h)
+        rows[group] = {"n": len(a), "before_px": float(b.mean()), "after_px": float(a.mean()),
+                       "before_within8": float((b <= 8).mean()), "after_within8": float((a <= 8).mean()),
+                       "before_3d_cm": float(np.median(b3)), "after_3d_cm": float(np.median(a3))}
+        print(f"  {group:<40} n={len(a):4d}  error {b.mean():5.1f} -> {a.mean():5.1f} px   "
+              f"within 8 px {100 * (b <= 8).mean():3.0f} -> {100 * (a <= 8).mean():3.0f} %   "
+              f"3-D median {np.median(b3):4.1f} -> {np.median(a3):4.1f} cm", flush=True)
+    return rows
+
+
+def train_free_layers(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], train: np.ndarray,
+                      steps: int, batch_size: int, lr: float) -> None:
+    """Train the backbone layers from ``pc.first_free`` on, the final norm and the pointer heads on the
+    cached ``train`` rows with the trainer's act-point loss; everything else stays frozen."""
+    lm = model.backbone.qwen.language_model
+    free = [*lm.layers[pc.first_free:], lm.norm, model.backbone.point_head]
+    free += [m for m in (model.point_offset, model.point_depth, model.point_depth_slope) if m is not None]
+    params = [p for m in free for p in m.parameters()]
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in params:
+        p.requires_grad_(True)
+    print(f"free: backbone layers {pc.first_free}..{len(lm.layers) - 1}, the final norm and the pointer heads "
+          f"({sum(p.numel() for p in params):,} parameters); the expert reads layers {sorted(set(model.action_expert.layer_map))}")
+    opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / max(1, steps)))))
+    gen = torch.Generator().manual_seed(0)
+    t1, run, acc = time.perf_counter(), [], []
+    for layer in free:
+        layer.train()
+    for step in range(steps):
+        idx = torch.as_tensor(train[torch.randint(0, len(train), (batch_size,), generator=gen).numpy()])
+        kv, batch = pointer_outputs(pc, cache, idx)
+        _, _, loss, metrics = model._training_point(kv, batch, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        run.append(float(loss.detach()))
+        acc.append(metrics.get("act_point/acc", np.nan))
+        if (step + 1) % 200 == 0:
+            dt = time.perf_counter() - t1
+            print(f"step {step + 1:5d}  loss {np.mean(run[-200:]):.4f}  cell acc {np.nanmean(acc[-200:]):.3f}  "
+                  f"{(step + 1) * batch_size / dt:.0f} samples/s  {dt / 60:.1f} min", flush=True)
+    model.eval()
+
+
 def main() -> None:
     from demo_episodes import demo_episodes, demo_parser, load_policy
 
@@ -264,62 +327,11 @@ def main() -> None:
     print(f"cache: {len(tags)} samples, prompt {cache['key_mask'].shape[1]} tokens, "
           f"{sum(v.numel() * v.element_size() for v in cache.values()) / 2**20:.0f} MiB, {time.perf_counter() - t0:.0f} s")
 
-    def report() -> dict[str, dict[str, float]]:
-        rows: dict[str, dict[str, float]] = {}
-        groups = [g for g in sorted(set(tags)) if not g.startswith("train/")]
-        if len(train):
-            groups.append("train")
-        for group in groups:
-            if group == "train":  # a fixed draw of the training samples
-                r = train[np.random.default_rng(1).permutation(len(train))[:1024]]
-            else:
-                r = np.flatnonzero(tags == group)
-            (b, b3), (a, a3) = errors(model, pc, cache, r, w, h, before=True), errors(model, pc, cache, r, w, h)
-            rows[group] = {"n": len(a), "before_px": float(b.mean()), "after_px": float(a.mean()),
-                           "before_within8": float((b <= 8).mean()), "after_within8": float((a <= 8).mean()),
-                           "before_3d_cm": float(np.median(b3)), "after_3d_cm": float(np.median(a3))}
-            print(f"  {group:<40} n={len(a):4d}  error {b.mean():5.1f} -> {a.mean():5.1f} px   "
-                  f"within 8 px {100 * (b <= 8).mean():3.0f} -> {100 * (a <= 8).mean():3.0f} %   "
-                  f"3-D median {np.median(b3):4.1f} -> {np.median(a3):4.1f} cm", flush=True)
-        return rows
-
     if args.steps > 0 and not len(train):
         raise SystemExit("nothing to train on: give --scenes or --shards")
-    lm = model.backbone.qwen.language_model
-    free = [*lm.layers[first_free:], lm.norm, model.backbone.point_head]
-    free += [m for m in (model.point_offset, model.point_depth, model.point_depth_slope) if m is not None]
-    params = [p for m in free for p in m.parameters()]
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in params:
-        p.requires_grad_(True)
-    print(f"free: backbone layers {first_free}..{n_layers - 1}, the final norm and the pointer heads "
-          f"({sum(p.numel() for p in params):,} parameters); the expert reads layers {sorted(set(model.action_expert.layer_map))}")
-    opt = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.95), weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, args.steps) / max(1, args.steps)))))
-    gen = torch.Generator().manual_seed(0)
-    t1, run, acc = time.perf_counter(), [], []
-    for layer in free:
-        layer.train()
-    for step in range(args.steps):
-        idx = torch.as_tensor(train[torch.randint(0, len(train), (args.batch_size,), generator=gen).numpy()])
-        kv, batch = pointer_outputs(pc, cache, idx)
-        _, _, loss, metrics = model._training_point(kv, batch, gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
-        run.append(float(loss.detach()))
-        acc.append(metrics.get("act_point/acc", np.nan))
-        if (step + 1) % 200 == 0:
-            dt = time.perf_counter() - t1
-            print(f"step {step + 1:5d}  loss {np.mean(run[-200:]):.4f}  cell acc {np.nanmean(acc[-200:]):.3f}  "
-                  f"{(step + 1) * args.batch_size / dt:.0f} samples/s  {dt / 60:.1f} min", flush=True)
-    model.eval()
+    train_free_layers(model, pc, cache, train, args.steps, args.batch_size, args.lr)
     print("held-out pointer error, before -> after:")
-    rows = report()
+    rows = report(model, pc, cache, tags, w, h)
     from services.policy.model.checkpoint import save_checkpoint
 
     out = save_checkpoint(Path(args.out), model, tf, include_world_model=False, overwrite=True,
