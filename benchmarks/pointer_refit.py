@@ -56,6 +56,7 @@ def scene_samples(cfg: Any, tasks: list[str], seeds: Iterable[int], seed_rng: in
                 "intrinsics": {c: f.K for c, f in frames.items()},
                 "state_history": np.stack([state] * k), "T_cam_ref": frames["head"].T_c_w,
                 "instruction": instr[int(rng.integers(len(instr)))],
+                # placeholders: the transform needs a chunk, the pointer's loss never reads it
                 "actions": np.repeat(state[None], h, 0), "action_mask": np.ones(h, bool), "delay": np.int64(0),
                 "act_point": np.full(3, np.nan) if p is None else np.asarray(p, np.float64),
             }
@@ -81,12 +82,16 @@ class PrefixCache:
         self.parts: list[dict[str, torch.Tensor]] = []
         self.tags: list[str] = []
         self._grab: dict[str, Any] = {}
-        layer = model.backbone.qwen.language_model.layers[first_free]
-        layer.register_forward_pre_hook(self._hook, with_kwargs=True)
+        lm = model.backbone.qwen.language_model
+        lm.register_forward_pre_hook(self._positions_hook, with_kwargs=True)
+        lm.layers[first_free].register_forward_pre_hook(self._hidden_hook, with_kwargs=True)
 
-    def _hook(self, module: Any, args: tuple, kwargs: dict) -> None:
+    def _positions_hook(self, module: Any, args: tuple, kwargs: dict) -> None:
+        # the backbone's own MRoPE positions; (t, h, w): a leading text row, where there is one, only shapes the mask
+        self._grab["positions"] = kwargs["position_ids"][-3:].detach()
+
+    def _hidden_hook(self, module: Any, args: tuple, kwargs: dict) -> None:
         self._grab["hidden"] = (args[0] if args else kwargs["hidden_states"]).detach()
-        self._grab["mask"] = kwargs.get("attention_mask")
 
     def add(self, tf: Any, samples: list[dict[str, Any]], tags: list[str], check: bool = False) -> None:
         """Run the backbone on ``samples`` (transformed in eval mode) and keep their prefix."""
@@ -95,7 +100,7 @@ class PrefixCache:
         with torch.no_grad():
             kv = m.encode(batch)
             est, xyz = pointer_3d(m, kv, batch)
-            pos = self._positions(batch)
+            pos = self._grab["positions"]
             if check:  # the cached prefix through the free layers must give the backbone's own output
                 again = self.top(self._grab["hidden"].float(), pos, kv.key_mask)
                 err = float((again - kv.hidden_states).abs()[kv.key_mask].max())  # padding rows aside
@@ -107,15 +112,6 @@ class PrefixCache:
         part.update({k: batch[k] for k in BATCH_KEYS if k in batch})
         self.parts.append(part)
         self.tags += tags
-
-    def _positions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(3, B, L) MRoPE positions of the batch, as the backbone computes them."""
-        bb = self.model.backbone
-        grid = torch.tensor([bb.grid_thw], dtype=torch.long).expand(int(batch["camera_present"].bool().sum()), 3)
-        pos, _ = bb.qwen.get_rope_index(batch["input_ids"], mm_token_type_ids=batch["mm_token_type_ids"].int(),
-                                        video_grid_thw=grid.clone(), attention_mask=batch["attention_mask"])
-        bb.qwen.rope_deltas = None
-        return pos[-3:]  # (t, h, w): a leading text row, where there is one, only shapes the mask
 
     def top(self, hidden: torch.Tensor, position_ids: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         """The free layers and the final norm on a cached prefix: the backbone's last hidden states."""
