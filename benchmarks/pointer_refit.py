@@ -13,7 +13,14 @@ The backbone runs once per sample (eval mode) up to the first free layer; its in
 and the free layers are trained on the cache with the trainer's own act-point loss (cell
 cross-entropy, sub-cell offset, log depth; :meth:`EgoSteerPolicy._training_point`). Reported before
 and after: the pointer's error (px) on the first frames of held-out seeds (``egosteer eval``'s trial
-seeds) per task, and on held-out demonstrations when given.
+seeds) per task, and on held-out demonstrations when given; in 3-D, the pointer's point at its own
+depth (what the expert's reach is built from) and the labelled pixel at the predicted depth (the
+depth head's own share of that error).
+
+``--whole`` trains the whole backbone instead, vision tower included, on the cached transformed
+inputs (forward and backward through everything at each step, ~30 samples/s here against ~200 for
+the top layer): the layers the expert reads change with it, so such a checkpoint needs its expert
+refitted (``expert_refit.py --teacher``) before it is evaluated.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/pointer_refit.py --checkpoint CK --scenes 1000 \\
         --shards 'runs/s32/[CD]_*/*.tar' --tasks pick_up_object,... --steps 3000 --out runs/s35/ptr
@@ -62,16 +69,22 @@ def scene_samples(cfg: Any, tasks: list[str], seeds: Iterable[int], seed_rng: in
             }
 
 
-def pointer_3d(model: Any, kv: Any, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """((B, 2) the pointer's point, (B, 3) it back-projected at the depth the head predicts there, camera frame,
-    m): the 3-D act point the expert's reach features are built from."""
+def pointer_3d(model: Any, kv: Any, batch: dict[str, torch.Tensor]
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """((B, 2) the pointer's point, (B, 3) it back-projected at the depth the head predicts there, (B, 3) the
+    labelled pixel back-projected at the depth the head predicts there; camera frame, m): the first 3-D
+    point is what the expert's reach features are built from, the second isolates the depth's error."""
     from services.policy.model.reach import backproject
 
     _, est, log_depth, keys = model._pointer_keys(kv, batch)
     if log_depth is None:
-        return est, torch.full((est.shape[0], 3), float("nan"))
-    depth = model.point_log_depth(est, log_depth, model.depth_slopes(keys)).exp()
-    return est, backproject(est, depth, batch["head_k"].float())
+        nan = torch.full((est.shape[0], 3), float("nan"))
+        return est, nan, nan
+    slopes, head_k = model.depth_slopes(keys), batch["head_k"].float()
+    xyz = backproject(est, model.point_log_depth(est, log_depth, slopes).exp(), head_k)
+    uv = batch["point_uv"].float()
+    at_label = backproject(uv, model.point_log_depth(uv, log_depth, slopes).exp(), head_k)
+    return est, xyz, at_label
 
 
 class PrefixCache:
@@ -93,13 +106,15 @@ class PrefixCache:
     def _hidden_hook(self, module: Any, args: tuple, kwargs: dict) -> None:
         self._grab["hidden"] = (args[0] if args else kwargs["hidden_states"]).detach()
 
-    def add(self, tf: Any, samples: list[dict[str, Any]], tags: list[str], check: bool = False) -> None:
-        """Run the backbone on ``samples`` (transformed in eval mode) and keep their prefix."""
+    def add(self, tf: Any, samples: list[dict[str, Any]], tags: list[str], check: bool = False,
+            score: bool = True) -> None:
+        """Run the backbone on ``samples`` (transformed in eval mode) and keep their prefix (and, whatever
+        ``score`` says, the pointer's estimate before training: the backbone pass gives it for free)."""
         batch = tf.collate([tf(s) for s in samples])
         m = self.model
         with torch.no_grad():
             kv = m.encode(batch)
-            est, xyz = pointer_3d(m, kv, batch)
+            est, xyz, dxyz = pointer_3d(m, kv, batch)
             pos = self._grab["positions"]
             if check:  # the cached prefix through the free layers must give the backbone's own output
                 again = self.top(self._grab["hidden"].float(), pos, kv.key_mask)
@@ -108,7 +123,8 @@ class PrefixCache:
                     raise RuntimeError(f"the cached prefix does not reproduce the backbone (max diff {err:.2e})")
                 print(f"prefix check: the free layers on the cache reproduce the backbone to {err:.1e}")
         part = {"hidden": self._grab["hidden"].half(), "position_ids": pos.to(torch.int32).transpose(0, 1),
-                "key_mask": kv.key_mask, "est0": est.float(), "xyz0": xyz.float()}
+                "key_mask": kv.key_mask, "est0": est.float(), "xyz0": xyz.float(),
+                "dxyz0": dxyz.float()}
         part.update({k: batch[k] for k in BATCH_KEYS if k in batch})
         self.parts.append(part)
         self.tags += tags
@@ -137,44 +153,107 @@ class PrefixCache:
 
         return {k: torch.cat([padded(p, k) for p in self.parts]) for k in self.parts[0]}
 
+    def outputs(self, cache: dict[str, torch.Tensor], idx: torch.Tensor) -> tuple[Any, dict[str, torch.Tensor]]:
+        """(BackboneOutput with the free layers' hidden states, the batch the pointer reads) for rows ``idx``."""
+        from services.policy.model.backbone import BackboneOutput
 
-def pointer_outputs(pc: PrefixCache, cache: dict[str, torch.Tensor], idx: torch.Tensor
-                    ) -> tuple[Any, dict[str, torch.Tensor]]:
-    """(BackboneOutput with the free layers' hidden states, the batch the pointer reads) for rows ``idx``."""
-    from services.policy.model.backbone import BackboneOutput
+        km = cache["key_mask"][idx]
+        used = int(km.sum(1).max())  # drop the padding every row of this batch shares
+        hidden = self.top(cache["hidden"][idx, :used].float(),
+                          cache["position_ids"][idx, :, :used].transpose(0, 1).long(), km[:, :used])
+        batch = {k: cache[k][idx] for k in BATCH_KEYS if k in cache}
+        batch["input_ids"] = batch["input_ids"][:, :used]
+        kv = BackboneOutput(keys=[], values=[], key_mask=km[:, :used], next_position=km.sum(1), hidden_states=hidden)
+        return kv, batch
 
-    km = cache["key_mask"][idx]
-    used = int(km.sum(1).max())  # drop the padding every row of this batch shares
-    hidden = pc.top(cache["hidden"][idx, :used].float(), cache["position_ids"][idx, :, :used].transpose(0, 1).long(),
-                    km[:, :used])
-    batch = {k: cache[k][idx] for k in BATCH_KEYS if k in cache}
-    batch["input_ids"] = batch["input_ids"][:, :used]
-    kv = BackboneOutput(keys=[], values=[], key_mask=km[:, :used], next_position=km.sum(1), hidden_states=hidden)
-    return kv, batch
+    def free_modules(self) -> list[torch.nn.Module]:
+        """The backbone layers from the first free one, the final norm and the pointer head."""
+        lm = self.model.backbone.qwen.language_model
+        return [*lm.layers[self.first_free:], lm.norm, self.model.backbone.point_head]
+
+    def describe(self) -> str:
+        n = len(self.model.backbone.qwen.language_model.layers)
+        return f"backbone layers {self.first_free}..{n - 1}, the final norm and the pointer heads"
 
 
-def errors(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], rows: np.ndarray, w: int, h: int,
-           before: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """(pointer error in px, error of its 3-D point in cm) of the ``rows`` that have a label: the refitted
-    pointer, or the original one (``before``)."""
-    px, cm = [np.zeros(0)], [np.zeros(0)]
+class InputCache:
+    """The transformed model inputs of every sample (``--whole``): the whole backbone, vision tower
+    included, runs forward and backward on them at every step. Images are kept in fp16 (~150 KiB a
+    sample for two cameras at 128x96)."""
+
+    LABELS = ("point_uv", "point_valid", "point_xyz")
+
+    def __init__(self, model: Any) -> None:
+        self.model, self.first_free = model, 0
+        self.items: list[dict[str, Any]] = []
+        self.tags: list[str] = []
+        self.parts: list[dict[str, torch.Tensor]] = []
+        self._tf: Any = None
+
+    def add(self, tf: Any, samples: list[dict[str, Any]], tags: list[str], check: bool = False,
+            score: bool = True) -> None:
+        """Transform ``samples`` (eval mode) and keep them; ``score``: also run the pointer as it was."""
+        self._tf = tf
+        items = [tf(s) for s in samples]
+        batch = tf.collate(items)
+        if score:
+            with torch.no_grad():
+                est, xyz, dxyz = pointer_3d(self.model, self.model.encode(batch), batch)
+        else:
+            est = torch.full((len(items), 2), float("nan"))
+            xyz = dxyz = torch.full((len(items), 3), float("nan"))
+        for it in items:
+            it["pixel_values"] = it["pixel_values"].astype(np.float16)
+        self.items += items
+        self.parts.append({"est0": est.float(), "xyz0": xyz.float(), "dxyz0": dxyz.float(), **{k: batch[k] for k in self.LABELS}})
+        self.tags += tags
+
+    def finish(self) -> dict[str, torch.Tensor]:
+        return {k: torch.cat([p[k] for p in self.parts]) for k in self.parts[0]}
+
+    def outputs(self, cache: dict[str, torch.Tensor], idx: torch.Tensor) -> tuple[Any, dict[str, torch.Tensor]]:
+        """The whole backbone's output on rows ``idx`` and their batch."""
+        items = [dict(self.items[int(i)]) for i in idx]
+        for it in items:
+            it["pixel_values"] = it["pixel_values"].astype(np.float32)
+        batch = self._tf.collate(items)
+        return self.model.encode(batch), batch
+
+    def free_modules(self) -> list[torch.nn.Module]:
+        return [self.model.backbone]
+
+    def describe(self) -> str:
+        return "the whole backbone (vision tower, every layer, the final norm) and the pointer heads"
+
+    def nbytes(self) -> int:
+        return sum(np.asarray(v).nbytes for it in self.items for v in it.values())
+
+
+def errors(model: Any, pc: PrefixCache | InputCache, cache: dict[str, torch.Tensor], rows: np.ndarray, w: int, h: int,
+           before: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pointer error in px, error of its 3-D point in cm, error of the labelled pixel at the predicted depth
+    in cm) of the ``rows`` that have a label: the refitted pointer, or the original one (``before``)."""
+    px, cm, dcm = [np.zeros(0)], [np.zeros(0)], [np.zeros(0)]
     with torch.no_grad():
         for s in range(0, len(rows), 128):
             idx = torch.as_tensor(rows[s:s + 128])
             if before:
-                est, xyz = cache["est0"][idx], cache["xyz0"][idx]
+                est, xyz, dxyz = cache["est0"][idx], cache["xyz0"][idx], cache["dxyz0"][idx]
             else:
-                est, xyz = pointer_3d(model, *pointer_outputs(pc, cache, idx))
+                est, xyz, dxyz = pointer_3d(model, *pc.outputs(cache, idx))
             ok = cache["point_valid"][idx].bool()
+            truth = cache["point_xyz"][idx].float()
             px.append(((est - cache["point_uv"][idx]) * torch.tensor([w, h])).norm(dim=1)[ok].numpy())
-            cm.append(100 * (xyz - cache["point_xyz"][idx].float()).norm(dim=1)[ok].numpy())
-    return np.concatenate(px), np.concatenate(cm)
+            cm.append(100 * (xyz - truth).norm(dim=1)[ok].numpy())
+            dcm.append(100 * (dxyz - truth).norm(dim=1)[ok].numpy())
+    return np.concatenate(px), np.concatenate(cm), np.concatenate(dcm)
 
 
-def report(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], tags: np.ndarray, w: int, h: int
+def report(model: Any, pc: PrefixCache | InputCache, cache: dict[str, torch.Tensor], tags: np.ndarray, w: int, h: int
            ) -> dict[str, dict[str, float]]:
     """Print and return, per held-out group (and a fixed draw of 1024 training samples), the pointer's
-    error before and after: mean px, share within 8 px, median 3-D cm."""
+    error before and after: mean px, share within 8 px, median 3-D cm, and the median 3-D error of the
+    labelled pixel at the predicted depth (the depth's own share)."""
     train = np.flatnonzero(np.char.startswith(tags, "train/"))
     rows: dict[str, dict[str, float]] = {}
     groups = [g for g in sorted(set(tags)) if not g.startswith("train/")]
@@ -185,30 +264,31 @@ def report(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], tags: np
             r = train[np.random.default_rng(1).permutation(len(train))[:1024]]
         else:
             r = np.flatnonzero(tags == group)
-        (b, b3), (a, a3) = errors(model, pc, cache, r, w, h, before=True), errors(model, pc, cache, r, w, h)
+        (b, b3, bd), (a, a3, ad) = errors(model, pc, cache, r, w, h, before=True), errors(model, pc, cache, r, w, h)
         rows[group] = {"n": len(a), "before_px": float(b.mean()), "after_px": float(a.mean()),
                        "before_within8": float((b <= 8).mean()), "after_within8": float((a <= 8).mean()),
-                       "before_3d_cm": float(np.median(b3)), "after_3d_cm": float(np.median(a3))}
+                       "before_3d_cm": float(np.median(b3)), "after_3d_cm": float(np.median(a3)),
+                       "before_depth_cm": float(np.median(bd)), "after_depth_cm": float(np.median(ad))}
         print(f"  {group:<40} n={len(a):4d}  error {b.mean():5.1f} -> {a.mean():5.1f} px   "
               f"within 8 px {100 * (b <= 8).mean():3.0f} -> {100 * (a <= 8).mean():3.0f} %   "
-              f"3-D median {np.median(b3):4.1f} -> {np.median(a3):4.1f} cm", flush=True)
+              f"3-D median {np.median(b3):4.1f} -> {np.median(a3):4.1f} cm   "
+              f"at the true pixel {np.median(bd):4.1f} -> {np.median(ad):4.1f} cm", flush=True)
     return rows
 
 
-def train_free_layers(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor], train: np.ndarray,
+def train_free_layers(model: Any, pc: PrefixCache | InputCache, cache: dict[str, torch.Tensor], train: np.ndarray,
                       steps: int, batch_size: int, lr: float) -> None:
     """Train the backbone layers from ``pc.first_free`` on, the final norm and the pointer heads on the
     cached ``train`` rows with the trainer's act-point loss; everything else stays frozen."""
-    lm = model.backbone.qwen.language_model
-    free = [*lm.layers[pc.first_free:], lm.norm, model.backbone.point_head]
+    free = pc.free_modules()
     free += [m for m in (model.point_offset, model.point_depth, model.point_depth_slope) if m is not None]
     params = [p for m in free for p in m.parameters()]
     for p in model.parameters():
         p.requires_grad_(False)
     for p in params:
         p.requires_grad_(True)
-    print(f"free: backbone layers {pc.first_free}..{len(lm.layers) - 1}, the final norm and the pointer heads "
-          f"({sum(p.numel() for p in params):,} parameters); the expert reads layers {sorted(set(model.action_expert.layer_map))}")
+    print(f"free: {pc.describe()} ({sum(p.numel() for p in params):,} parameters); "
+          f"the expert reads layers {sorted(set(model.action_expert.layer_map))}")
     opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / max(1, steps)))))
@@ -218,7 +298,7 @@ def train_free_layers(model: Any, pc: PrefixCache, cache: dict[str, torch.Tensor
         layer.train()
     for step in range(steps):
         idx = torch.as_tensor(train[torch.randint(0, len(train), (batch_size,), generator=gen).numpy()])
-        kv, batch = pointer_outputs(pc, cache, idx)
+        kv, batch = pc.outputs(cache, idx)
         _, _, loss, metrics = model._training_point(kv, batch, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -245,29 +325,33 @@ def main() -> None:
     ap.add_argument("--scene-seed0", type=int, default=30000)
     ap.add_argument("--heldout-seed0", type=int, default=10000, help="first held-out scene seed (egosteer eval's)")
     ap.add_argument("--heldout", type=int, default=20, help="held-out scenes per task")
-    ap.add_argument("--heldout-shards", default="", help="held-out demonstrations, scored at --stride")
+    ap.add_argument("--heldout-shards", default="", help="held-out demonstrations, scored at --heldout-stride")
+    ap.add_argument("--heldout-stride", type=int, default=None, help="default: --stride")
     ap.add_argument("--other-state-p", type=float, default=0.0,
                     help="give a training sample another demonstration frame's state with this probability, so that "
                          "the pointer cannot read the target off the hand's pose")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--whole", action="store_true",
+                    help="train the whole backbone, vision tower included, not only the layers above the expert's: "
+                         "the expert's inputs change, so refit it after (expert_refit.py --teacher)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
     model, tf, cfg, asm = load_policy(args.checkpoint)
     if not cfg.act_point.enabled:
         raise SystemExit(f"{args.checkpoint} has no act point (act_point.enabled)")
-    first_free = max(model.action_expert.layer_map) + 1
+    first_free = 0 if args.whole else max(model.action_expert.layer_map) + 1
     n_layers = cfg.backbone.num_hidden_layers
     if first_free >= n_layers:
         raise SystemExit(f"the action expert reads backbone layer {first_free - 1}, the last: no layer is free")
     tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
     w, h = cfg.inputs.image_width, cfg.inputs.image_height
-    pc = PrefixCache(model, first_free)
+    pc: PrefixCache | InputCache = InputCache(model) if args.whole else PrefixCache(model, first_free)
     t0 = time.perf_counter()
 
-    def fill(source: Iterable[tuple[str, dict]], name: str) -> None:
+    def fill(source: Iterable[tuple[str, dict]], name: str, score: bool = True) -> None:
         buf: list[dict] = []
         tags: list[str] = []
         n0 = len(pc.tags)
@@ -275,17 +359,17 @@ def main() -> None:
             buf.append(s)
             tags.append(tag)
             if len(buf) == 32:
-                pc.add(tf, buf, tags, check=not pc.parts)
+                pc.add(tf, buf, tags, check=not pc.parts, score=score)
                 buf, tags = [], []
                 if (len(pc.tags) - n0) % 1024 == 0:
                     print(f"  {name}: {len(pc.tags) - n0} samples, {time.perf_counter() - t0:.0f} s", flush=True)
         if buf:
-            pc.add(tf, buf, tags, check=not pc.parts)
+            pc.add(tf, buf, tags, check=not pc.parts, score=score)
         print(f"{name}: {len(pc.tags) - n0} samples ({time.perf_counter() - t0:.0f} s)", flush=True)
 
-    def demo_frames(pattern: str, split: str) -> Iterator[tuple[str, dict]]:
+    def demo_frames(pattern: str, split: str, stride: int) -> Iterator[tuple[str, dict]]:
         for task, le in demo_episodes(pattern, tasks, cams):
-            for t in range(0, len(le), args.stride):
+            for t in range(0, len(le), stride):
                 yield f"{split}/demo/{task}", asm.assemble(le, t, 0, 0)
 
     scenes = range(args.scene_seed0, args.scene_seed0 + args.scenes)
@@ -294,7 +378,7 @@ def main() -> None:
         raise SystemExit("--scene-seed0 overlaps the held-out seeds")
     fill(((f"heldout/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, held, 1)), "held-out scenes")
     if args.heldout_shards:
-        ho = list(demo_frames(args.heldout_shards, "heldout"))
+        ho = list(demo_frames(args.heldout_shards, "heldout", args.heldout_stride or args.stride))
         fill(ho, "held-out demonstration frames")
         # the same frames with another frame's state: how much does the pointer read the hand's pose?
         perm = np.random.default_rng(2).permutation(len(ho))
@@ -312,16 +396,17 @@ def main() -> None:
             yield tag, s
 
     if args.shards:
-        fill(other_state(demo_frames(args.shards, "train"), True), "training demonstration frames")
+        fill(other_state(demo_frames(args.shards, "train", args.stride), True), "training demonstration frames", score=False)
     fill(other_state(((f"train/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, scenes, 0)), False),
-         "training scenes")
+         "training scenes", score=False)
     if not pc.parts:
         raise SystemExit("no samples: give --heldout, --scenes or --shards")
     cache = pc.finish()
     tags = np.asarray(pc.tags)
     train = np.flatnonzero(np.char.startswith(tags, "train/"))
-    print(f"cache: {len(tags)} samples, prompt {cache['key_mask'].shape[1]} tokens, "
-          f"{sum(v.numel() * v.element_size() for v in cache.values()) / 2**20:.0f} MiB, {time.perf_counter() - t0:.0f} s")
+    size = pc.nbytes() if isinstance(pc, InputCache) else sum(v.numel() * v.element_size() for v in cache.values())
+    prompt = "" if isinstance(pc, InputCache) else f", prompt {cache['key_mask'].shape[1]} tokens"
+    print(f"cache: {len(tags)} samples{prompt}, {size / 2**20:.0f} MiB, {time.perf_counter() - t0:.0f} s")
 
     if args.steps > 0 and not len(train):
         raise SystemExit("nothing to train on: give --scenes or --shards")
@@ -334,9 +419,13 @@ def main() -> None:
                           metadata={"pointer_refit": {"from": args.checkpoint, "shards": args.shards, "stride": args.stride,
                                                       "scenes_per_task": args.scenes, "other_state_p": args.other_state_p, "scene_seed0": args.scene_seed0,
                                                       "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
-                                                      "free_layers": list(range(first_free, n_layers)),
+                                                      "free_layers": list(range(first_free, n_layers)), "whole": args.whole,
+                                                      "expert_stale": args.whole,
                                                       "samples": int(len(train)), "heldout": rows}})
     print(f"wrote {out}")
+    if args.whole:
+        print("the backbone layers the action expert reads changed: refit the expert on this checkpoint "
+              "(expert_refit.py --teacher) before evaluating it")
 
 
 if __name__ == "__main__":
