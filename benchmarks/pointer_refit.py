@@ -184,7 +184,7 @@ class InputCache:
     LABELS = ("point_uv", "point_valid", "point_xyz")
 
     def __init__(self, model: Any) -> None:
-        self.model, self.first_free = model, 0
+        self.model = model
         self.items: list[dict[str, Any]] = []
         self.tags: list[str] = []
         self.parts: list[dict[str, torch.Tensor]] = []
@@ -192,7 +192,8 @@ class InputCache:
 
     def add(self, tf: Any, samples: list[dict[str, Any]], tags: list[str], check: bool = False,
             score: bool = True) -> None:
-        """Transform ``samples`` (eval mode) and keep them; ``score``: also run the pointer as it was."""
+        """Transform ``samples`` (eval mode) and keep them; ``score``: also run the pointer as it was
+        (``check`` is :class:`PrefixCache`'s: nothing here is reconstructed, so nothing to check)."""
         self._tf = tf
         items = [tf(s) for s in samples]
         batch = tf.collate(items)
@@ -265,12 +266,13 @@ def report(model: Any, pc: PrefixCache | InputCache, cache: dict[str, torch.Tens
         else:
             r = np.flatnonzero(tags == group)
         (b, b3, bd), (a, a3, ad) = errors(model, pc, cache, r, w, h, before=True), errors(model, pc, cache, r, w, h)
+        bw, aw = (float((x <= 8).mean()) if np.isfinite(x).any() else float("nan") for x in (b, a))  # nan: not scored
         rows[group] = {"n": len(a), "before_px": float(b.mean()), "after_px": float(a.mean()),
-                       "before_within8": float((b <= 8).mean()), "after_within8": float((a <= 8).mean()),
+                       "before_within8": bw, "after_within8": aw,
                        "before_3d_cm": float(np.median(b3)), "after_3d_cm": float(np.median(a3)),
                        "before_depth_cm": float(np.median(bd)), "after_depth_cm": float(np.median(ad))}
         print(f"  {group:<40} n={len(a):4d}  error {b.mean():5.1f} -> {a.mean():5.1f} px   "
-              f"within 8 px {100 * (b <= 8).mean():3.0f} -> {100 * (a <= 8).mean():3.0f} %   "
+              f"within 8 px {100 * bw:3.0f} -> {100 * aw:3.0f} %   "
               f"3-D median {np.median(b3):4.1f} -> {np.median(a3):4.1f} cm   "
               f"at the true pixel {np.median(bd):4.1f} -> {np.median(ad):4.1f} cm", flush=True)
     return rows
@@ -278,8 +280,9 @@ def report(model: Any, pc: PrefixCache | InputCache, cache: dict[str, torch.Tens
 
 def train_free_layers(model: Any, pc: PrefixCache | InputCache, cache: dict[str, torch.Tensor], train: np.ndarray,
                       steps: int, batch_size: int, lr: float) -> None:
-    """Train the backbone layers from ``pc.first_free`` on, the final norm and the pointer heads on the
-    cached ``train`` rows with the trainer's act-point loss; everything else stays frozen."""
+    """Train ``pc.free_modules()`` (the layers above the expert's, or with ``--whole`` the whole backbone)
+    and the pointer's offset and depth heads on the cached ``train`` rows with the trainer's act-point
+    loss; everything else stays frozen."""
     free = pc.free_modules()
     free += [m for m in (model.point_offset, model.point_depth, model.point_depth_slope) if m is not None]
     params = [p for m in free for p in m.parameters()]
