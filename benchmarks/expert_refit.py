@@ -154,6 +154,8 @@ def row_weights(cache: dict[str, torch.Tensor], tasks: list[str], spec: str) -> 
             w[tasks.index(name)] = float(value)
         except ValueError:
             raise SystemExit(f"--task-weights: {item!r} is not task=weight") from None
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) == 0:
+        raise SystemExit(f"--task-weights {spec!r}: weights must be finite and >= 0, and not all 0")
     task = cache["task"].long()
     out = torch.where(task >= 0, w[task.clamp_min(0)], torch.ones(()))
     share = {t: float(out[task == i].sum() / out.sum()) for i, t in enumerate(tasks)}
