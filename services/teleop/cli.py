@@ -43,7 +43,8 @@ def collect(
     max_time: Annotated[Optional[float], typer.Option(help="cut every attempt at this many simulated seconds (with "
                                                           "--keep-failures: the opening seconds of many scenes; in process only)")] = None,
     approach: Annotated[str, typer.Option(help="the operator's way onto grasps and presses: hover (stop above, pause, "
-                                               "descend) or sweep (one continuous move; in process only)")] = "hover",
+                                               "descend), sweep (one continuous move; in process only) or steady (sweep by an "
+                                               "operator who never varies tempo, pauses or heights; in process only)")] = "hover",
 ) -> None:
     """Scripted demonstrations through the whole path (operator -> arbiter -> controller -> simulator -> recorder)."""
     from rich.console import Console
@@ -62,7 +63,7 @@ def collect(
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
     if bus and approach != "hover":
-        raise typer.BadParameter("--approach sweep runs in process only")
+        raise typer.BadParameter(f"--approach {approach} runs in process only")
     from services.teleop.perturb import PerturbConfig
 
     try:

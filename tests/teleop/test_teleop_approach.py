@@ -1,5 +1,5 @@
-"""The scripted operator's two ways onto a grasp: stop above it and pause ("hover"), or one
-continuous move that comes down onto it ("sweep")."""
+"""The scripted operator's ways onto a grasp: stop above it and pause ("hover"), one continuous
+move that comes down onto it ("sweep"), or that move by an operator who never varies ("steady")."""
 
 import numpy as np
 import pytest
@@ -46,7 +46,7 @@ def test_unknown_approach_is_refused():
 def test_hover_stops_above_the_grasp_and_sweep_does_not():
     """Hover: the wrist stands still above the object before the descent. Sweep: it is moving all
     the way until it is at the grasp, and arrives from above (no horizontal offset once low)."""
-    for approach in ("hover", "sweep"):
+    for approach in ("hover", "sweep", "steady"):
         pos, hand = _reach(approach)
         speed, z_grasp, path = _approach_phase(pos, hand)
         high = path[1:, 2] > z_grasp + 0.03  # more than 3 cm above where the hand closes
@@ -69,3 +69,19 @@ def test_sweep_demonstrations_succeed_and_say_so():
         assert r.status["approach"] == "sweep"
     r = st.run_episode("pick_up_object", 5)
     assert r.success and r.status["approach"] == "hover"
+
+
+def test_steady_operator_is_the_same_every_episode():
+    """Steady: one style whatever the seed (no tempo, pause or height drawn); the varied operator's
+    style differs between seeds."""
+    a, b = (Style.sample(np.random.default_rng(s), approach="steady") for s in (1, 2))
+    assert a == b and a.hesitation == (0.0, 0.0) and a.sweeps
+    assert Style.sample(np.random.default_rng(1)) != Style.sample(np.random.default_rng(2))
+
+
+def test_steady_demonstrations_succeed_and_say_so():
+    st = RobotStack(image_size=None)
+    for task in ("pick_up_object", "open_drawer"):
+        r = st.run_episode(task, 7, recorder=EpisodeRecorder(), approach="steady")
+        assert r.success, f"{task}: {r.reason}"
+        assert r.status["approach"] == "steady"

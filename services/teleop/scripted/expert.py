@@ -53,7 +53,9 @@ def other(side: str) -> str:
     return "right" if side == "left" else "left"
 
 
-APPROACHES = ("hover", "sweep")
+#: "steady" is "sweep" by an operator who never varies: one tempo, no hesitation, one pre-grasp
+#: height and closing time for every episode (:meth:`Style.steady`)
+APPROACHES = ("hover", "sweep", "steady")
 
 
 def check_approach(approach: str) -> str:
@@ -82,9 +84,27 @@ class Style:
     #: and its chunks miss by ~4 cm even open loop (benchmarks/README.md, sessions 22 and 31).
     approach: str = "hover"
 
+    @property
+    def sweeps(self) -> bool:
+        """Whether contact is approached in one continuous move (sweep and steady)."""
+        return self.approach in ("sweep", "steady")
+
+    @classmethod
+    def steady(cls) -> "Style":
+        """The consistent operator: every episode at the middle of :meth:`sample`'s ranges, no
+        hesitation, sweeping onto contacts. Why: a varied operator's tempo and pauses are not
+        visible in one observation, so a cloned policy averages them (session 37: an MLP given the
+        exact state and act point picks 0 of 20 from varied demonstrations, closing the hand during
+        the descent and stalling at the hover, and 6 of 20 from steady ones)."""
+        return cls(tempo=Tempo(speed=0.35, turn_speed=2.0, min_duration=0.375), hesitation=(0.0, 0.0),
+                   approach_height=(0.10, 0.10), offset=0.001, heading_jitter=0.05, tremor=0.0002,
+                   close_time=(0.45, 0.45), approach="steady")
+
     @classmethod
     def sample(cls, rng: np.random.Generator, approach: str = "hover") -> "Style":
         check_approach(approach)
+        if approach == "steady":
+            return cls.steady()
         return cls(
             tempo=Tempo(speed=float(rng.uniform(0.28, 0.42)), turn_speed=float(rng.uniform(1.6, 2.4)),
                         min_duration=float(rng.uniform(0.3, 0.45))),
@@ -417,7 +437,7 @@ class Expert:
                  slow_scale: float = 0.5) -> Script:
         """Come to ``goal`` through the pre-contact pose ``pre`` in this operator's manner
         (:attr:`Style.approach`): stop there and pause, or sweep through it."""
-        if self.style.approach == "sweep":
+        if self.style.sweeps:
             yield from self.move_via(side, pre, goal, slow_scale=slow_scale, hand=hand)
             return
         yield from self.move(side, pre, hand=hand)
