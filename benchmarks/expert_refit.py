@@ -99,7 +99,8 @@ def cache_key(args: Any) -> dict[str, Any]:
     return {"checkpoint": stamp(Path(args.checkpoint) / "model.safetensors"),
             "shards": [stamp(f) for f in shard_files(args.shards)], "tasks": args.tasks, "stride": args.stride,
             "teacher": args.teacher, "dagger_shards": [stamp(f) for f in shard_files(args.dagger_shards)],
-            "dagger_stride": args.dagger_stride if args.dagger_shards else None}
+            "dagger_stride": args.dagger_stride if args.dagger_shards else None,
+            **({"mask_proprio": True} if getattr(args, "mask_proprio", False) else {})}  # older caches keep their key
 
 
 def load_or_build(path: str | None, key: dict[str, Any], build: Callable[[], tuple[dict, list[int]]]
@@ -182,10 +183,15 @@ def main() -> None:
                          "strides and --teacher (a mismatch is refused); else build it and save it there")
     ap.add_argument("--task-weights", default="",
                     help="draw rows of these tasks this many times as often, e.g. 'pick_up_object=3,ball_in_bucket=3'")
+    ap.add_argument("--mask-proprio", action="store_true",
+                    help="set backbone.proprio_mask_p = 1: the cache (and the written checkpoint, at inference) "
+                         "has every proprio frame masked, so the expert cannot copy the state history")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
     model, tf, cfg, asm = load_policy(args.checkpoint)
+    if args.mask_proprio:
+        model.config.backbone.proprio_mask_p = 1.0
     fl = model.config.flow
     if fl.slow_prefix_p > 0 or fl.prefix_drift_p > 0:  # train-mode augmentations the cache cannot replay
         raise SystemExit(f"{args.checkpoint}: flow.slow_prefix_p={fl.slow_prefix_p} / prefix_drift_p={fl.prefix_drift_p}: "
@@ -232,6 +238,7 @@ def main() -> None:
                                                      "batch_size": args.batch_size, "lr": args.lr, "frames": N,
                                                      "teacher": args.teacher, "stride": args.stride,
                                                      "task_weights": args.task_weights,
+                                                     "mask_proprio": args.mask_proprio,
                                                      "dagger_shards": args.dagger_shards,
                                                      "dagger_stride": args.dagger_stride if args.dagger_shards else None}})
     print(f"wrote {out}")

@@ -175,6 +175,21 @@ def test_backbone_runs_once_per_chunk(tiny_model, batch_two_cams):
     assert calls == {"backbone": 1, "expert": 7}
 
 
+def test_proprio_mask_p_one_hides_the_state_at_inference_too(tiny_model, batch_two_cams):
+    """backbone.proprio_mask_p = 1 (expert_refit --mask-proprio): every proprio frame is the mask
+    token in eval mode as in training, so the backbone's KV is the same whatever the state."""
+    m = copy.deepcopy(tiny_model).eval()
+    other = dict(batch_two_cams, proprio=torch.randn_like(batch_two_cams["proprio"]) * 3)
+    with torch.no_grad():
+        differs = (m.encode(batch_two_cams).keys[0] - m.encode(other).keys[0]).abs().max().item()
+        m.config.backbone.proprio_mask_p = 1.0
+        same = (m.encode(batch_two_cams).keys[0] - m.encode(other).keys[0]).abs().max().item()
+    assert differs > 1e-4, "with p < 1 the state reaches the backbone at inference"
+    assert same == 0.0
+    toks = m.backbone.embed_proprio(other["proprio"], None, None)
+    assert (toks == m.backbone.proprio_mask_token).all()
+
+
 def test_training_dropouts(tiny_model, transform, tiny_cfg):
     bb = tiny_model.backbone
     proprio = torch.zeros(4000, 4, 48)

@@ -99,7 +99,9 @@ class EgoSteerBackbone(nn.Module):
         if proprio_valid is not None:
             keep &= proprio_valid.bool()
         p = self.config.backbone.proprio_mask_p
-        if self.training and p > 0:
+        if p >= 1.0:  # the state never reaches the backbone, in training or at inference
+            keep = torch.zeros_like(keep)
+        elif self.training and p > 0:
             u = torch.rand(proprio.shape[:2], device=proprio.device, generator=generator)
             keep &= u >= p
         return torch.where(keep[..., None], tokens, self.proprio_mask_token.to(tokens.dtype))

@@ -101,7 +101,10 @@ class BackboneConfig:
     vision_start_token_id: int = 151652
     vision_end_token_id: int = 151653
     proprio_token_id: int = 151669  # added to Qwen's tokenizer (first free id) when loading it
-    # proprio history encoder: 2-layer MLP, each frame masked by a learned token with this p
+    # proprio history encoder: 2-layer MLP, each frame masked by a learned token with this p in
+    # training; p >= 1 masks every frame in training and inference alike: the backbone never sees the
+    # state (the action expert still gets the reach, which is built from it). Why: a policy cloned
+    # with the state history copies it (benchmarks/README.md, session 37)
     proprio_mask_p: float = 0.75
     # >0: a pointer head of this width (query: the hidden state where an answer starts; keys: the image
     # tokens), trained on the co-training data's point answers (backbone.vlm_losses). Training only;
