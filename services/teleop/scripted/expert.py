@@ -91,8 +91,9 @@ class Style:
 
     @classmethod
     def steady(cls) -> "Style":
-        """The consistent operator: every episode at the middle of :meth:`sample`'s ranges, no
-        hesitation, sweeping onto contacts. Why: a varied operator's tempo and pauses are not
+        """The consistent operator: one style for every episode (mid-range tempo, pre-grasp height
+        and closing time, the smallest aim error and tremor :meth:`sample` draws, no hesitation),
+        sweeping onto contacts. Why: a varied operator's tempo and pauses are not
         visible in one observation, so a cloned policy averages them (session 37: an MLP given the
         exact state and act point picks 0 of 20 from varied demonstrations, closing the hand during
         the descent and stalling at the hover, and 6 of 20 from steady ones)."""
