@@ -51,11 +51,16 @@ def demo_episodes(pattern: str, tasks: list[str] | None, cameras: tuple[str, ...
             yield entry.task, (entry if index_only else load_episode(shard, entry, cameras))
 
 
+def instructed_side(text: str) -> str:
+    """The hand an instruction names: "left" or "right" (right when it names none, as the tasks do)."""
+    return "left" if "left hand" in text.lower() else "right"
+
+
 def instructed_wrist(le: Any) -> slice:
     """The 48-D slice of the wrist position of the hand the episode's instruction names (right if none)."""
     from shared.layout import HAND_SLICES
 
-    return HAND_SLICES["left" if "left hand" in le.ep.instructions[0].lower() else "right"].wrist_pos
+    return HAND_SLICES[instructed_side(le.ep.instructions[0])].wrist_pos
 
 
 def observation(tf: Any, sample: dict[str, Any]) -> dict[str, Any]:

@@ -38,8 +38,10 @@ HANDS = ("left", "right")
 
 
 def instructed_hand(text: str) -> int:
-    """0 left, 1 right: the hand an instruction names (right when it names none, as the tasks do)."""
-    return 0 if "left hand" in text.lower() else 1
+    """The index in :data:`HANDS` of the hand an instruction names (its one-hot feature)."""
+    from demo_episodes import instructed_side
+
+    return HANDS.index(instructed_side(text))
 
 
 def features(proprio: torch.Tensor, state_t: torch.Tensor, xyz: torch.Tensor, hand: torch.Tensor,
