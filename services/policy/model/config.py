@@ -321,6 +321,16 @@ class ActPointConfig:
     #: depth head's whole offline error (L1 0.028 on log depth, ~2.4 cm at 0.8 m), and the hand closed
     #: 3-4 cm above the ball where the depth was 3 cm short (session 24's probe).
     depth_slope: bool = False
+    #: with ``reach``: a reach prior (:mod:`services.policy.model.reach_prior`), an MLP from the reach
+    #: features and a bag of the instruction's token embeddings (no image, no state) to the whole
+    #: chunk, trained by masked L2; the flow expert then models the rest, ``a - prior``. Why: with the
+    #: exact point such an MLP picks 13 of 20 new scenes where one given the state history picks 0 and
+    #: the expert 2-4 of 8 (session 37): the state lets a cloned policy copy its demonstrations.
+    reach_prior: bool = False
+    reach_prior_hidden: int = 512
+    reach_prior_layers: int = 3
+    reach_prior_dropout: float = 0.1
+    reach_prior_loss_weight: float = 1.0
 
 
 @dataclass
@@ -383,6 +393,12 @@ class EgoSteerConfig:
             raise ValueError("act_point.reach_direction moves along the reach: set act_point.reach")
         if ap.reach_fraction and not ap.reach:
             raise ValueError("act_point.reach_fraction moves along the reach: set act_point.reach")
+        if ap.reach_prior and not ap.reach:
+            raise ValueError("act_point.reach_prior maps the reach to a chunk: set act_point.reach")
+        if ap.reach_prior_hidden < 1 or ap.reach_prior_layers < 1 or not 0.0 <= ap.reach_prior_dropout < 1.0:
+            raise ValueError("act_point.reach_prior_hidden and _layers must be >= 1 and _dropout in [0, 1)")
+        if ap.reach_prior_loss_weight < 0:
+            raise ValueError("act_point.reach_prior_loss_weight must be >= 0")
         if ap.reach_site not in REACH_SITES:
             raise ValueError(f"act_point.reach_site must be one of {REACH_SITES}, got {ap.reach_site!r}")
         if ap.offset and not ap.enabled:

@@ -44,6 +44,7 @@ from services.policy.model.config import EgoSteerConfig, get_config
 from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, guided_euler_sample, rtc_noisy_inputs,
                                         sample_delay, sample_eta, slow_prefix)
 from services.policy.model.reach import backproject, reach_features
+from services.policy.model.reach_prior import ReachPrior, instruction_bag, prior_loss
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
 
 BACKBONE_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "camera_present", "proprio")
@@ -93,6 +94,41 @@ class EgoSteerPolicy(nn.Module):
         if self.point_depth_slope is not None:
             nn.init.zeros_(self.point_depth_slope.weight)
             nn.init.zeros_(self.point_depth_slope.bias)
+        # a chunk from the reach and the instruction alone, which the flow adds to (act_point.reach_prior)
+        self.reach_prior = self._new_reach_prior() if ap.reach_prior else None
+
+    def _new_reach_prior(self) -> ReachPrior:
+        ap, i = self.config.act_point, self.config.inputs
+        return ReachPrior(self.config.backbone.hidden_size, i.chunk_horizon, i.action_dim, ap.reach_prior_hidden,
+                          ap.reach_prior_layers, ap.reach_prior_dropout)
+
+    def enable_reach_prior(self) -> ReachPrior:
+        """Give a loaded checkpoint a reach prior (output at zero, so its chunks are unchanged until it
+        trains); the config records it, so a saved checkpoint rebuilds it."""
+        if not self.config.act_point.reach:
+            raise ValueError("act_point.reach_prior maps the reach to a chunk: this checkpoint has no act_point.reach")
+        if self.reach_prior is None:
+            self.config.act_point.reach_prior = True
+            self.config.validate()
+            w = self.action_expert.action_in.weight
+            self.reach_prior = self._new_reach_prior().to(w.device, w.dtype).train(self.training)
+        return self.reach_prior
+
+    def instruction_features(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, D) the reach prior's view of the prompt: the mean token embedding of the instruction
+        (:func:`~services.policy.model.reach_prior.instruction_bag`), no gradient into the backbone."""
+        ids = batch["input_ids"].to(self.device)
+        with torch.no_grad():
+            emb = self.backbone.embed_tokens(ids)
+        return instruction_bag(emb, ids, batch["attention_mask"].to(self.device), self.config.backbone.proprio_token_id)
+
+    def prior_of(self, reach: torch.Tensor | None, instruction: torch.Tensor | None) -> torch.Tensor | None:
+        """(B, h, A) the reach prior's chunk, or None without ``act_point.reach_prior``."""
+        if self.reach_prior is None:
+            return None
+        if reach is None or instruction is None:
+            raise ValueError("the reach prior needs the reach features and the instruction features")
+        return self.reach_prior(reach, instruction).float()
 
     # ------------------------------------------------------------------ shared
     @property
@@ -285,8 +321,10 @@ class EgoSteerPolicy(nn.Module):
             delay = sample_delay(B, fcfg.train_max_delay, device=actions.device, generator=generator)
         delay = delay.to(actions.device).long()
         point, reach, l_point, point_metrics = self._training_point(kv, batch, generator)
+        prior = self.prior_of(reach, self.instruction_features(batch)) if self.reach_prior is not None else None
         l_cfm = self.expert_cfm_loss(kv, actions, delay, point, reach, self._pos_scale(batch), batch.get("action_mask"),
-                                     batch.get("action_hold"), generator)
+                                     batch.get("action_hold"), generator, prior=prior)
+        l_prior = None if prior is None else prior_loss(prior, actions, batch.get("action_mask"))
 
         l_wm = None
         if self.world_model is not None:
@@ -304,7 +342,11 @@ class EgoSteerPolicy(nn.Module):
         total = l_cfm if l_wm is None else l_cfm + self.config.world_model.loss_weight * l_wm
         if l_point is not None:
             total = total + l_point
+        if l_prior is not None:
+            total = total + self.config.act_point.reach_prior_loss_weight * l_prior
         metrics = {"loss/cfm": float(l_cfm.detach()), **point_metrics}
+        if l_prior is not None:
+            metrics["loss/reach_prior"] = float(l_prior.detach())
         if l_wm is not None:
             metrics["loss/wm"] = float(l_wm.detach())
         metrics["delay/mean"] = float(delay.float().mean())
@@ -313,11 +355,14 @@ class EgoSteerPolicy(nn.Module):
     def expert_cfm_loss(self, kv: BackboneOutput, actions: torch.Tensor, delay: torch.Tensor,
                         point: torch.Tensor | None, reach: torch.Tensor | None, pos_scale: torch.Tensor | None,
                         mask: torch.Tensor | None = None, action_hold: torch.Tensor | None = None,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, prior: torch.Tensor | None = None) -> torch.Tensor:
         """L_CFM of the action expert alone on a backbone pass ``kv``: ``num_noise_samples`` draws per
         sample, the RTC prefix of ``delay`` steps clean and out of the loss. Separate from
-        :meth:`compute_loss` so that the expert can train on a cached prefix (``benchmarks/expert_refit.py``)."""
+        :meth:`compute_loss` so that the expert can train on a cached prefix (``benchmarks/expert_refit.py``).
+        With a reach ``prior`` (B, h, A) the flow models the residual ``actions - prior`` (prior detached)."""
         fcfg = self.config.flow
+        if prior is not None:
+            actions = actions - prior.detach().to(actions)
         n = fcfg.num_noise_samples
         B = actions.shape[0]
         kv_n = kv.repeat_interleave(n)
@@ -457,6 +502,7 @@ class EgoSteerPolicy(nn.Module):
             point = est if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
             if log_depth is not None:
                 reach = self.reach_of(point, log_depth, batch, slope=self.depth_slopes(keys))
+        prior = self.prior_of(reach, self.instruction_features(batch)) if self.reach_prior is not None else None
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
@@ -465,6 +511,10 @@ class EgoSteerPolicy(nn.Module):
             prefix = prefix.to(dev, torch.float32)
             if prefix.ndim == 2:
                 prefix = prefix[None].expand(B, -1, -1)
+        committed = prefix
+        if prefix is not None and prior is not None:  # the flow samples the residual: so is its prefix
+            n = min(prefix.shape[1], h)
+            prefix = prefix[:, :n] - prior[:, :n]
 
         pos_scale = self._pos_scale(batch)
 
@@ -474,10 +524,15 @@ class EgoSteerPolicy(nn.Module):
         if guide is not None:
             if delay:
                 raise ValueError("guided sampling is unconditioned: pass delay 0 and the prefix in the guide target")
-            out = guided_euler_sample(velocity, noise, guide[0].to(dev, torch.float32), guide[1].to(dev),
+            target = guide[0].to(dev, torch.float32)
+            out = guided_euler_sample(velocity, noise, target if prior is None else target - prior, guide[1].to(dev),
                                       steps, max_guidance)
         else:
             out = euler_sample(velocity, noise, prefix, delay, steps)
+        if prior is not None:
+            out = out + prior
+            if delay:  # exactly the committed actions, not their round trip through the residual
+                out[:, :delay] = committed[:, :delay].to(out.dtype)
         _sync(dev)
         t2 = time.perf_counter()
         return SampleOutput(actions=out, delay=delay, timing_s={"backbone": t1 - t0, "denoise": t2 - t1}, point=point)
