@@ -60,7 +60,8 @@ def build_cache(model, tf, asm, episodes: Iterable[tuple[str, Any, int]], batch_
                 "values": torch.stack([kv.values[l] for l in layers], 1).half(),
                 "key_mask": kv.key_mask, "next_position": kv.next_position, "point": point,
                 "reach": reach, "pos_scale": model._pos_scale(batch),
-                "actions": batch["actions"].float(), "action_mask": batch["action_mask"]}
+                "actions": batch["actions"].float(), "action_mask": batch["action_mask"],
+                "instruction": model.instruction_features(batch).half()}
         parts.append({k: v for k, v in part.items() if v is not None})
 
     n_ep, row_task = 0, []
@@ -136,8 +137,53 @@ def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: t
                         next_position=cache["next_position"][idx])
     get = lambda k: cache[k][idx] if k in cache else None  # noqa: E731
     delay = sample_delay(len(idx), model.config.flow.train_max_delay, generator=gen)
+    prior = None
+    if model.reach_prior is not None:
+        with torch.no_grad():
+            prior = model.prior_of(cache["reach"][idx], cache["instruction"][idx].float())
     return model.expert_cfm_loss(kv, cache["actions"][idx], delay, get("point"), get("reach"), get("pos_scale"),
-                                 cache["action_mask"][idx], generator=gen)
+                                 cache["action_mask"][idx], generator=gen, prior=prior)
+
+
+def fit_prior(model, cache: dict[str, torch.Tensor], steps: int, batch_size: int, lr: float,
+              weights: torch.Tensor | None, gen: torch.Generator) -> None:
+    """Train the reach prior alone on the cached reach, instruction and chunk (masked L2), before the
+    expert refits on its residual. Cheap: no backbone, no expert; every tenth block of 256 rows is held out."""
+    from services.policy.model.reach_prior import prior_loss
+
+    if "instruction" not in cache or "reach" not in cache:
+        raise SystemExit("--reach-prior: this cache has no instruction features or no reach (an older "
+                         "expert_refit.py, or a checkpoint without act_point.reach); give another --cache path")
+    prior = model.reach_prior
+    N = cache["actions"].shape[0]
+    held = (torch.arange(N) // 256) % 10 == 0  # rows run episode by episode: blocks of ~4 episodes held out
+    tr, va = torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
+    w = None if weights is None else weights[tr]
+    opt = torch.optim.AdamW(prior.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
+
+    def loss_of(idx: torch.Tensor) -> torch.Tensor:
+        return prior_loss(model.prior_of(cache["reach"][idx], cache["instruction"][idx].float()),
+                          cache["actions"][idx], cache["action_mask"][idx])
+
+    t0, run = time.perf_counter(), []
+    for step in range(steps):
+        pick = (torch.randint(0, len(tr), (batch_size,), generator=gen) if w is None
+                else torch.multinomial(w, batch_size, replacement=True, generator=gen))
+        prior.train()
+        loss = loss_of(tr[pick])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        run.append(float(loss.detach()))
+        if (step + 1) % 500 == 0 or step + 1 == steps:
+            prior.eval()
+            with torch.no_grad():
+                held_loss = float(np.mean([float(loss_of(va[i:i + 1024])) for i in range(0, len(va), 1024)]))
+            print(f"prior step {step + 1:5d}  loss {np.mean(run[-500:]):.4f}  held-out {held_loss:.4f}"
+                  f"  {time.perf_counter() - t0:.0f} s", flush=True)
+    prior.eval()
 
 
 def row_weights(cache: dict[str, torch.Tensor], tasks: list[str], spec: str) -> torch.Tensor | None:
@@ -186,6 +232,11 @@ def main() -> None:
     ap.add_argument("--mask-proprio", action="store_true",
                     help="set backbone.proprio_mask_p = 1: the cache (and the written checkpoint, at inference) "
                          "has every proprio frame masked, so the expert cannot copy the state history")
+    ap.add_argument("--reach-prior", action="store_true",
+                    help="give the expert a reach prior (act_point.reach_prior: an MLP from the reach and the "
+                         "instruction to the chunk), fit it first, then refit the expert on the residual")
+    ap.add_argument("--prior-steps", type=int, default=3000, help="steps of the reach prior's own fit (batch 256)")
+    ap.add_argument("--prior-lr", type=float, default=1e-3)
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
@@ -209,12 +260,15 @@ def main() -> None:
                                   lambda: build_cache(model, tf, asm, episodes, teacher=args.teacher, tasks=tasks))
     N = cache["actions"].shape[0]
     weights = row_weights(cache, tasks, args.task_weights)
+    gen = torch.Generator().manual_seed(0)
+    if args.reach_prior:
+        model.enable_reach_prior()
+        fit_prior(model, cache, args.prior_steps, 256, args.prior_lr, weights, gen)
     expert = model.action_expert
     expert.train()
     opt = torch.optim.AdamW(expert.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, args.steps) / args.steps))))
-    gen = torch.Generator().manual_seed(0)
+        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, args.steps) / max(args.steps, 1)))))
     t0, run = time.perf_counter(), []
     for step in range(args.steps):
         idx = (torch.randint(0, N, (args.batch_size,), generator=gen) if weights is None
@@ -239,6 +293,8 @@ def main() -> None:
                                                      "teacher": args.teacher, "stride": args.stride,
                                                      "task_weights": args.task_weights,
                                                      "mask_proprio": args.mask_proprio,
+                                                     "reach_prior": ({"steps": args.prior_steps, "lr": args.prior_lr}
+                                                                     if args.reach_prior else None),
                                                      "dagger_shards": args.dagger_shards,
                                                      "dagger_stride": args.dagger_stride if args.dagger_shards else None}})
     print(f"wrote {out}")
