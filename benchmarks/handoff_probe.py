@@ -105,8 +105,8 @@ def main() -> None:
                     help="with --oracle-point: the reach also gets the simulator's true 3-D point (head camera frame) "
                          "instead of back-projecting the true pixel at the predicted depth")
     ap.add_argument("--prior-only", action="store_true",
-                    help="act_point.reach_prior checkpoints: zero the flow's velocity, so each chunk is the reach "
-                         "prior's alone (needs --noise-scale 0: the flow then starts and stays at a zero residual)")
+                    help="act_point.reach_prior checkpoints: serve the reach prior alone "
+                         "(act_point.reach_prior_flow_scale = 0: no flow residual)")
     ap.add_argument("--trace", action="store_true",
                     help="print, at every 2nd policy request: the palm from the target (world cm), the hand's "
                          "thumb-index distance, and the chunk's planned wrist height change and distance at steps 8 and 16")
@@ -114,7 +114,6 @@ def main() -> None:
     a = ap.parse_args()
 
     import numpy as np
-    import torch
 
     from services.evaluation.evaluate import EvalConfig, Evaluator
     from services.teleop.policy_drivers import replay_policy
@@ -148,9 +147,9 @@ def main() -> None:
         install_true_xyz(driver.runtime.model, ev)
     if a.prior_only:
         model = driver.runtime.model
-        if model.reach_prior is None or a.noise_scale != 0:
-            sys.exit("--prior-only needs a checkpoint with act_point.reach_prior and --noise-scale 0")
-        model.action_expert.forward = lambda x, *_a, **_k: torch.zeros_like(x)
+        if model.reach_prior is None:
+            sys.exit("--prior-only needs a checkpoint with act_point.reach_prior")
+        model.config.act_point.reach_prior_flow_scale = 0.0
     plan: dict[str, object] = {}
     horizon = driver.runtime.config.inputs.chunk_horizon
 

@@ -103,3 +103,26 @@ def test_the_prior_needs_the_reach():
     model = build_model(act_point_config(reach=False), seed=0)
     with pytest.raises(ValueError, match="no act_point.reach"):
         model.enable_reach_prior()
+
+
+def test_flow_scale_zero_serves_the_prior_alone_after_the_committed_prefix():
+    cfg, tf, model = _model()
+    model.enable_reach_prior()
+    _live_prior(model)
+    rng = np.random.default_rng(4)
+    batch = tf.collate([tf(raw_sample(cfg, rng, training=False))])
+    noise = torch.randn(1, 32, 48, generator=torch.Generator().manual_seed(0))
+    prefix = 0.1 * torch.randn(4, 48, generator=torch.Generator().manual_seed(2))
+    whole = model.sample_actions(batch, noise=noise, prefix=prefix, delay=4).actions
+    model.config.act_point.reach_prior_flow_scale = 0.0
+    alone = model.sample_actions(batch, noise=noise, prefix=prefix, delay=4).actions
+    kv = model.encode(batch)
+    _, est, log_depth, keys = model._pointer_keys(kv, batch)
+    prior = model.prior_of(model.reach_of(est, log_depth, batch, slope=model.depth_slopes(keys)),
+                           model.instruction_features(batch))
+    assert torch.equal(alone[0, :4], prefix)
+    assert torch.allclose(alone[0, 4:], prior[0, 4:], atol=1e-6), "the suffix is the prior's"
+    assert not torch.allclose(alone, whole, atol=1e-3), "the flow's residual is left out"
+    model.config.act_point.reach_prior_flow_scale = 1.5
+    with pytest.raises(ValueError, match="reach_prior_flow_scale"):
+        model.config.validate()

@@ -331,6 +331,10 @@ class ActPointConfig:
     reach_prior_layers: int = 3
     reach_prior_dropout: float = 0.1
     reach_prior_loss_weight: float = 1.0
+    #: at inference the chunk is ``prior + reach_prior_flow_scale * residual``; 0 serves the prior alone
+    #: (the flow is then not run). Why: with the exact point the prior alone pressed the button in 7 of
+    #: 8 scenes and prior + flow in 2 (session 38): the residual flow brings the copying back.
+    reach_prior_flow_scale: float = 1.0
 
 
 @dataclass
@@ -397,8 +401,8 @@ class EgoSteerConfig:
             raise ValueError("act_point.reach_prior maps the reach to a chunk: set act_point.reach")
         if ap.reach_prior_hidden < 1 or ap.reach_prior_layers < 1 or not 0.0 <= ap.reach_prior_dropout < 1.0:
             raise ValueError("act_point.reach_prior_hidden and _layers must be >= 1 and _dropout in [0, 1)")
-        if ap.reach_prior_loss_weight < 0:
-            raise ValueError("act_point.reach_prior_loss_weight must be >= 0")
+        if ap.reach_prior_loss_weight < 0 or not 0.0 <= ap.reach_prior_flow_scale <= 1.0:
+            raise ValueError("act_point.reach_prior_loss_weight must be >= 0 and reach_prior_flow_scale in [0, 1]")
         if ap.reach_site not in REACH_SITES:
             raise ValueError(f"act_point.reach_site must be one of {REACH_SITES}, got {ap.reach_site!r}")
         if ap.offset and not ap.enabled:

@@ -521,7 +521,10 @@ class EgoSteerPolicy(nn.Module):
         def velocity(x: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
             return self.action_expert(x.to(dtype), eta.to(dtype), kv, point, reach, pos_scale).float()
 
-        if guide is not None:
+        flow_scale = self.config.act_point.reach_prior_flow_scale if prior is not None else 1.0
+        if flow_scale == 0.0:  # the prior alone: no flow to integrate
+            out = torch.zeros_like(noise)
+        elif guide is not None:
             if delay:
                 raise ValueError("guided sampling is unconditioned: pass delay 0 and the prefix in the guide target")
             target = guide[0].to(dev, torch.float32)
@@ -530,7 +533,7 @@ class EgoSteerPolicy(nn.Module):
         else:
             out = euler_sample(velocity, noise, prefix, delay, steps)
         if prior is not None:
-            out = out + prior
+            out = prior + flow_scale * out
             if delay:  # exactly the committed actions, not their round trip through the residual
                 out[:, :delay] = committed[:, :delay].to(out.dtype)
         _sync(dev)
