@@ -58,14 +58,19 @@ def test_a_new_prior_leaves_the_chunk_unchanged_and_a_trained_one_keeps_the_comm
     assert torch.allclose(again, live, atol=1e-5)
 
 
-def test_the_flow_learns_the_residual_and_the_prior_its_own_loss():
+def _training_batch(seed: int):
+    """A model with a (zero) reach prior in training mode, and one labelled training batch."""
     cfg, tf, model = _model()
     model.enable_reach_prior()
     model.train()
-    rng = np.random.default_rng(2)
+    rng = np.random.default_rng(seed)
     s = raw_sample(cfg, rng)
     s["act_point"] = np.array([0.05, -0.02, 0.5])
-    batch = tf.collate([tf(s, train=True, rng=rng)])
+    return model, tf.collate([tf(s, train=True, rng=rng)])
+
+
+def test_the_flow_learns_the_residual_and_the_prior_its_own_loss():
+    model, batch = _training_batch(2)
     kv = model.encode(batch)
     point, reach, _, _ = model._training_point(kv, batch, torch.Generator().manual_seed(0))
     actions = batch["actions"].float()
@@ -81,13 +86,8 @@ def test_the_flow_learns_the_residual_and_the_prior_its_own_loss():
 
 
 def test_the_training_loss_trains_the_prior_on_the_chunk():
-    cfg, tf, model = _model()
-    model.enable_reach_prior()
-    model.train()
-    rng = np.random.default_rng(3)
-    s = raw_sample(cfg, rng)
-    s["act_point"] = np.array([0.05, -0.02, 0.5])
-    out = model.compute_loss(tf.collate([tf(s, train=True, rng=rng)]), generator=torch.Generator().manual_seed(0))
+    model, batch = _training_batch(3)
+    out = model.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     assert "loss/reach_prior" in out.metrics and out.metrics["loss/reach_prior"] > 0
     out.loss.backward()
     assert model.reach_prior.out.weight.grad.abs().sum() > 0
