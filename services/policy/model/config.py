@@ -333,7 +333,7 @@ class ActPointConfig:
     reach_prior_loss_weight: float = 1.0
     #: at inference the chunk is ``prior + reach_prior_flow_scale * residual``; 0 serves the prior alone
     #: (the flow is then not run). Why: with the exact point the prior alone pressed the button in 7 of
-    #: 8 scenes and prior + flow in 2 (session 38): the residual flow brings the copying back.
+    #: 8 scenes and prior + flow in 2 (session 38): the residual undid what the prior got right.
     reach_prior_flow_scale: float = 1.0
 
 
