@@ -107,6 +107,8 @@ def main() -> None:
     ap.add_argument("--prior-only", action="store_true",
                     help="act_point.reach_prior checkpoints: serve the reach prior alone "
                          "(act_point.reach_prior_flow_scale = 0: no flow residual)")
+    ap.add_argument("--flow-scale", type=float, default=None,
+                    help="act_point.reach_prior checkpoints: serve prior + this x the flow's residual")
     ap.add_argument("--trace", action="store_true",
                     help="print, at every 2nd policy request: the palm from the target (world cm), the hand's "
                          "thumb-index distance, and the chunk's planned wrist height change and distance at steps 8 and 16")
@@ -145,11 +147,12 @@ def main() -> None:
         if not a.oracle_point:
             sys.exit("--oracle-xyz needs --oracle-point")
         install_true_xyz(driver.runtime.model, ev)
-    if a.prior_only:
+    if a.prior_only or a.flow_scale is not None:
         model = driver.runtime.model
         if model.reach_prior is None:
-            sys.exit("--prior-only needs a checkpoint with act_point.reach_prior")
-        model.config.act_point.reach_prior_flow_scale = 0.0
+            sys.exit("--prior-only and --flow-scale need a checkpoint with act_point.reach_prior")
+        model.config.act_point.reach_prior_flow_scale = 0.0 if a.prior_only else a.flow_scale
+        model.config.validate()
     plan: dict[str, object] = {}
     horizon = driver.runtime.config.inputs.chunk_horizon
 
