@@ -63,12 +63,10 @@ class ChunkMLP(nn.Module):
     """(B, F) -> (B, h, 48) normalised relative actions."""
 
     def __init__(self, in_dim: int, horizon: int, action_dim: int, hidden: int, layers: int, dropout: float = 0.0) -> None:
+        from services.policy.model.reach_prior import mlp_body
+
         super().__init__()
-        dims = [in_dim] + [hidden] * layers
-        mods: list[nn.Module] = []
-        for a, b in zip(dims[:-1], dims[1:]):
-            mods += [nn.Linear(a, b), nn.LayerNorm(b), nn.SiLU(), nn.Dropout(dropout)]
-        self.body = nn.Sequential(*mods)
+        self.body = mlp_body(in_dim, hidden, layers, dropout)
         self.out = nn.Linear(hidden, horizon * action_dim)
         self.shape = (horizon, action_dim)
 
@@ -104,10 +102,10 @@ def build_dataset(args: Any, tf: Any, asm: Any, cfg: Any, tasks: list[str]) -> d
 
 
 def chunk_loss(net: ChunkMLP, f: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Masked mean squared error over the normalised chunk."""
-    pred = net(f)
-    m = mask.float()[..., None]
-    return (((pred - actions.float()) ** 2) * m).sum() / (m.sum() * pred.shape[-1]).clamp_min(1)
+    """Masked mean squared error over the normalised chunk (the reach prior's own loss)."""
+    from services.policy.model.reach_prior import prior_loss
+
+    return prior_loss(net(f), actions, mask)
 
 
 def train(net: ChunkMLP, data: dict[str, torch.Tensor], f_all: torch.Tensor, args: Any) -> list[float]:

@@ -30,6 +30,15 @@ def instruction_bag(embeds: torch.Tensor, input_ids: torch.Tensor, attention_mas
     return (embeds.float() * keep).sum(1) / keep.sum(1).clamp_min(1.0)
 
 
+def mlp_body(in_dim: int, hidden: int, layers: int, dropout: float) -> nn.Sequential:
+    """``layers`` x (Linear, LayerNorm, SiLU, Dropout): the body of the prior and of
+    ``benchmarks/lowdim_ceiling.py``'s MLP, so the two measure the same network."""
+    mods: list[nn.Module] = []
+    for i in range(layers):
+        mods += [nn.Linear(in_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden), nn.SiLU(), nn.Dropout(dropout)]
+    return nn.Sequential(*mods)
+
+
 class ReachPrior(nn.Module):
     """(B, 14) reach features and (B, D) instruction bag -> (B, h, A) normalised chunk."""
 
@@ -38,11 +47,7 @@ class ReachPrior(nn.Module):
         super().__init__()
         self.horizon, self.action_dim = horizon, action_dim
         self.text = nn.Sequential(nn.Linear(text_dim, text_features), nn.LayerNorm(text_features))
-        mods: list[nn.Module] = []
-        for i in range(layers):
-            a = REACH_FEATURES + text_features if i == 0 else hidden
-            mods += [nn.Linear(a, hidden), nn.LayerNorm(hidden), nn.SiLU(), nn.Dropout(dropout)]
-        self.body = nn.Sequential(*mods)
+        self.body = mlp_body(REACH_FEATURES + text_features, hidden, layers, dropout)
         self.out = nn.Linear(hidden, horizon * action_dim)
         self.reset_output()
 
