@@ -31,7 +31,7 @@ from services.trainer.config import ConfigError, TrainConfig, load_config, valid
 
 log = logging.getLogger("egosteer.trainer")
 #: compute_loss metrics logged as they come (window means): the act-point pointer's loss, accuracy, error
-EXTRA_METRICS = ("loss/act_point", "loss/act_depth", "loss/act_offset", "act_point/", "loss/reach_prior")
+EXTRA_METRICS = ("loss/act_point", "loss/act_depth", "loss/act_offset", "act_point/", "loss/reach_prior", "loss/locator", "locator/")
 
 
 @dataclass
@@ -120,7 +120,7 @@ def build_run_model(cfg: TrainConfig, model_cfg: Any, device: torch.device):
                      **src.model.state_dict()}
         missing, unexpected = model.load_state_dict(state, strict=False)
         fresh = ("backbone.point_head.", "action_expert.point_embed.", "point_depth.", "point_offset.", "point_depth_slope.", "action_expert.reach_embed.",
-                 "action_expert.reach_gain.", "action_expert.reach_fraction.", "reach_prior.")
+                 "action_expert.reach_gain.", "action_expert.reach_fraction.", "reach_prior.", "locator.")
         for prefix in fresh:  # a pointer head or act-point embedding added now starts from its initialisation
             if any(k.startswith(prefix) for k in missing):
                 log.info("init checkpoint %s has no %s: it starts fresh", cfg.init.checkpoint, prefix.rstrip("."))

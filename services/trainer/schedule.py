@@ -24,7 +24,7 @@ from services.trainer.config import GROUPS, OptimConfig
 
 #: parts new to the pretrained backbone: they learn at the expert's rate from the first step
 NEW_BACKBONE_PARTS = ("backbone.proprio_encoder.", "backbone.proprio_mask_token", "point_depth.",
-                      "point_offset.", "point_depth_slope.", "reach_prior.")
+                      "point_offset.", "point_depth_slope.", "reach_prior.", "locator.")
 
 
 def module_group(name: str) -> str:

@@ -335,6 +335,15 @@ class ActPointConfig:
     #: (the flow is then not run). Why: with the exact point the prior alone pressed the button in 7 of
     #: 8 scenes and prior + flow in 2 (session 38): the residual undid what the prior got right.
     reach_prior_flow_scale: float = 1.0
+    #: with ``reach``: a point locator (:mod:`services.policy.model.locator`), a small convolutional
+    #: network on the head camera's current frame at full input resolution, FiLM-conditioned on the
+    #: instruction's bag of token embeddings, gives the point (4-px cells plus a sub-cell offset) and
+    #: its depth in place of the backbone's pointer and depth head. Why: the pointer's 16-px tokens
+    #: miss the small objects on new layouts by 10-18 px, and the reach prior presses the neighbouring
+    #: button on that error; with the true pixel it presses 10 of 20 instead of 1 (session 38).
+    locator: bool = False
+    locator_channels: tuple[int, ...] = (32, 48, 64, 64)
+    locator_loss_weight: float = 1.0
 
 
 @dataclass
@@ -403,6 +412,12 @@ class EgoSteerConfig:
             raise ValueError("act_point.reach_prior_hidden and _layers must be >= 1 and _dropout in [0, 1)")
         if ap.reach_prior_loss_weight < 0 or not 0.0 <= ap.reach_prior_flow_scale <= 1.0:
             raise ValueError("act_point.reach_prior_loss_weight must be >= 0 and reach_prior_flow_scale in [0, 1]")
+        if ap.locator and not ap.reach:
+            raise ValueError("act_point.locator gives the reach its point and depth: set act_point.reach")
+        if ap.locator and (len(ap.locator_channels) < 3 or any(c < 8 or c % 8 for c in ap.locator_channels)):
+            raise ValueError("act_point.locator_channels: at least 3 blocks, each a positive multiple of 8")
+        if ap.locator and (i.image_height % 4 or i.image_width % 4 or ap.locator_loss_weight < 0):
+            raise ValueError("act_point.locator needs an image size divisible by 4 and locator_loss_weight >= 0")
         if ap.reach_site not in REACH_SITES:
             raise ValueError(f"act_point.reach_site must be one of {REACH_SITES}, got {ap.reach_site!r}")
         if ap.offset and not ap.enabled:

@@ -41,6 +41,7 @@ from torch import nn
 from services.policy.model.action_expert import ActionExpert
 from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
 from services.policy.model.config import EgoSteerConfig, get_config
+from services.policy.model.locator import LocatorOutput, PointLocator
 from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, guided_euler_sample, rtc_noisy_inputs,
                                         sample_delay, sample_eta, slow_prefix)
 from services.policy.model.reach import backproject, reach_features
@@ -96,6 +97,42 @@ class EgoSteerPolicy(nn.Module):
             nn.init.zeros_(self.point_depth_slope.bias)
         # a chunk from the reach and the instruction alone, which the flow adds to (act_point.reach_prior)
         self.reach_prior = self._new_reach_prior() if ap.reach_prior else None
+        # a convolutional point locator on the head frame, in place of the pointer (act_point.locator)
+        self.locator = self._new_locator() if ap.locator else None
+
+    def _new_locator(self) -> PointLocator:
+        ap, i = self.config.act_point, self.config.inputs
+        return PointLocator(self.config.backbone.hidden_size, (i.image_height, i.image_width), tuple(ap.locator_channels))
+
+    def enable_locator(self) -> PointLocator:
+        """Give a loaded checkpoint a point locator (untrained: fit it before serving); the config
+        records it, so a saved checkpoint rebuilds it, and the transform then writes ``head_image``."""
+        if not self.config.act_point.reach:
+            raise ValueError("act_point.locator gives the reach its point and depth: this checkpoint has no act_point.reach")
+        if self.locator is None:
+            self.config.act_point.locator = True
+            self.config.validate()
+            w = self.action_expert.action_in.weight
+            self.locator = self._new_locator().to(w.device).train(self.training)
+        return self.locator
+
+    def locate(self, batch: dict[str, torch.Tensor]) -> LocatorOutput:
+        """The locator's scores, offsets and depths on the batch's ``head_image`` (the transform writes it)."""
+        if self.locator is None:
+            raise ValueError("this checkpoint has no point locator (act_point.locator is false)")
+        if "head_image" not in batch:
+            raise KeyError("act_point.locator reads 'head_image' (the transform writes it when act_point.locator is set)")
+        return self.locator(batch["head_image"].to(self.device), self.instruction_features(batch))
+
+    def located_point(self, batch: dict[str, torch.Tensor], uv: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor, LocatorOutput]:
+        """((B, 2) the locator's point, or ``uv`` where given; (B,) the locator's depth (m) there; its output);
+        samples without a head camera get the image centre."""
+        out = self.locate(batch)
+        est = self.locator.point(out).detach() if uv is None else uv.to(self.device, torch.float32)
+        has_head = batch["camera_present"].to(self.device).bool()[:, list(self.config.inputs.cameras).index("head")]
+        est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
+        return est, self.locator.log_depth_at(out, est).detach().exp(), out
 
     def _new_reach_prior(self) -> ReachPrior:
         ap, i = self.config.act_point, self.config.inputs
@@ -239,6 +276,15 @@ class EgoSteerPolicy(nn.Module):
         if missing:
             raise KeyError(f"act_point.reach needs {missing} in the batch (the transform writes them)")
         depth = self.point_log_depth(uv, log_depth.detach(), None if slope is None else slope.detach()).exp()
+        return self._reach_at(uv, depth, batch, xyz)
+
+    def _reach_at(self, uv: torch.Tensor, depth: torch.Tensor, batch: dict[str, torch.Tensor],
+                  xyz: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 14) reach features of normalised points ``uv`` (B, 2) at depths ``depth`` (B,) in m, or of
+        camera-frame points ``xyz`` (B, 3) where given and finite."""
+        missing = [k for k in ("head_k", "state_t") if k not in batch]
+        if missing:
+            raise KeyError(f"act_point.reach needs {missing} in the batch (the transform writes them)")
         head_k = batch["head_k"].to(self.device).float()
         known = head_k[:, 0] > 0  # no head camera: no point to reach for, the features are zero
         p = backproject(uv, depth, torch.where(known[:, None], head_k, torch.ones_like(head_k)))
@@ -410,13 +456,17 @@ class EgoSteerPolicy(nn.Module):
         uv = batch["point_uv"].to(self.device).float()
         valid = batch["point_valid"].to(self.device).bool()
         teach = valid & (torch.rand(valid.shape, device=self.device, generator=generator) < ap.teacher_p)
-        point = torch.where(teach[:, None], uv, est)
+        loc = self.located_point(batch) if self.locator is not None else None
+        point = torch.where(teach[:, None], uv, est if loc is None else loc[0])
         reach = None
         if log_depth is not None:
             if "point_xyz" not in batch:
                 raise KeyError("act_point.reach trains on 'point_xyz' (the transform writes it)")
-            xyz = batch["point_xyz"].to(self.device).float()
-            reach = self.reach_of(point, log_depth, batch, torch.where(teach[:, None], xyz, float("nan")), slope)
+            xyz = torch.where(teach[:, None], batch["point_xyz"].to(self.device).float(), float("nan"))
+            if loc is None:
+                reach = self.reach_of(point, log_depth, batch, xyz, slope)
+            else:  # the locator's depth at the locator's point (taught rows: the exact point)
+                reach = self._reach_at(point, loc[1], batch, xyz)
         if not bool(valid.any()):
             return point, reach, None, {}
         target = self.point_cell(uv[valid])
@@ -439,6 +489,13 @@ class EgoSteerPolicy(nn.Module):
             l_depth = (pred - z.log()).abs().mean()
             loss = loss + ap.depth_loss_weight * l_depth
             metrics["loss/act_depth"] = float(l_depth.detach())
+        if loc is not None:
+            z = batch["point_xyz"].to(self.device).float()[valid, 2]
+            l_loc, m_loc = self.locator.loss(
+                LocatorOutput(loc[2].logits[valid], loc[2].offset[valid], loc[2].log_depth[valid]), uv[valid], z,
+                ap.depth_loss_weight)
+            loss = loss + ap.locator_loss_weight * l_loc
+            metrics.update(m_loc)
         return point, reach, loss, metrics
 
     def vlm_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -498,10 +555,15 @@ class EgoSteerPolicy(nn.Module):
             raise ValueError("this checkpoint has no act point (act_point.enabled is false)")
         reach = None
         if self.config.act_point.enabled:
-            _, est, log_depth, keys = self._pointer_keys(kv, batch)
-            point = est if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
-            if log_depth is not None:
-                reach = self.reach_of(point, log_depth, batch, slope=self.depth_slopes(keys))
+            given = None if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
+            if self.locator is not None:  # the locator's point and depth, or its depth at a given point
+                point, depth, _ = self.located_point(batch, given)
+                reach = self._reach_at(point, depth, batch)
+            else:
+                _, est, log_depth, keys = self._pointer_keys(kv, batch)
+                point = est if given is None else given
+                if log_depth is not None:
+                    reach = self.reach_of(point, log_depth, batch, slope=self.depth_slopes(keys))
         prior = self.prior_of(reach, self.instruction_features(batch)) if self.reach_prior is not None else None
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:

@@ -31,7 +31,8 @@ in c_t (the policy's pointer label, :class:`~services.policy.model.config.ActPoi
 training sample carries the three keys, and every sample ``head_k``, the head camera's normalised
 intrinsics (zeros without a head camera; :mod:`services.policy.model.reach`); with
 ``act_point.reach_fraction`` also ``action_pos_scale`` (6,), normalised action units per metre of
-the wrist positions.
+the wrist positions; with ``act_point.locator`` also ``head_image`` (3, H, W) uint8, the current head
+frame at the config's resolution (zeros without a head camera; :mod:`services.policy.model.locator`).
 """
 
 from __future__ import annotations
@@ -398,6 +399,11 @@ class EgoSteerTransform:
         has_head = images.get("head") is not None and "head" in intr
         if has_head:
             out["head_k"] = normalised_intrinsics(intr["head"], np.asarray(images["head"]).shape[1:3])
+        if self.config.act_point.locator:  # the locator's input: the current head frame, (3, H, W) uint8
+            head = np.zeros((3, i.image_height, i.image_width), np.uint8)
+            if present[list(i.cameras).index("head")]:
+                head = _resize(np.asarray(images["head"])[-1], i.image_height, i.image_width).transpose(2, 0, 1)
+            out["head_image"] = np.ascontiguousarray(head)
         if has_targets:
             out.update(self._training_targets(sample, T, state_t))
             uv, ok, xyz = np.zeros(2, np.float32), False, np.zeros(3, np.float32)

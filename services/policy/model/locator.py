@@ -1,0 +1,135 @@
+"""The point locator: a small convolutional network that finds the act point in the head camera's frame.
+
+Why: the backbone's pointer scores 16-px merged tokens of a vision tower trained on 574 table layouts;
+on new layouts it misses the small objects by 10-18 px (sessions 35-38), and the reach prior, which
+lands with the exact point (the button 7 of 8), presses the neighbouring button on that error. A
+convolution is translation-equivariant, so what it learns about a red cube at one place holds at
+every other, and a scene costs the simulator ~60 ms to build: thousands of labelled layouts are
+cheap. The locator reads the current head frame at full input resolution and the instruction's bag of
+token embeddings (FiLM in every block: which object, which colour), and gives, per 4-px cell, a score,
+a sub-cell offset and the log depth there. The backbone and its pointer are untouched: the locator's
+point and depth replace theirs where the expert and the reach prior read them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+#: image pixels per locator cell (two stride-2 convolutions)
+LOCATOR_STRIDE = 4
+
+
+@dataclass
+class LocatorOutput:
+    logits: torch.Tensor  # (B, n) score of every cell, row-major over the (H/4, W/4) grid
+    offset: torch.Tensor  # (B, n, 2) the point's offset from each cell's centre, in cell units (u, v)
+    log_depth: torch.Tensor  # (B, n) log depth (m) along the camera's +z at each cell
+
+
+class FiLMConv(nn.Module):
+    """Conv 3x3 -> GroupNorm -> (1 + gamma) * x + beta from the instruction -> SiLU."""
+
+    def __init__(self, cin: int, cout: int, text_features: int, stride: int = 1, dilation: int = 1) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation, bias=False)
+        self.norm = nn.GroupNorm(8, cout)
+        self.film = nn.Linear(text_features, 2 * cout)
+        nn.init.zeros_(self.film.weight)  # an untrained modulation is the identity
+        nn.init.zeros_(self.film.bias)
+
+    def forward(self, x: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        gamma, beta = self.film(text)[..., None, None].chunk(2, dim=1)
+        return F.silu(self.norm(self.conv(x)) * (1 + gamma) + beta)
+
+
+def coord_channels(b: int, h: int, w: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """(B, 2, h, w) normalised image coordinates of every pixel's centre, in [0, 1]: depth depends on
+    where in the image a cell lies (the camera looks down on the table), which a convolution cannot see."""
+    v = (torch.arange(h, device=device, dtype=dtype) + 0.5) / h
+    u = (torch.arange(w, device=device, dtype=dtype) + 0.5) / w
+    return torch.stack(torch.meshgrid(u, v, indexing="xy"), 0)[None].expand(b, -1, -1, -1)
+
+
+class PointLocator(nn.Module):
+    """(B, 3, H, W) uint8 head frame + (B, D) instruction bag -> :class:`LocatorOutput` on the (H/4, W/4) grid."""
+
+    def __init__(self, text_dim: int, image_hw: tuple[int, int], channels: tuple[int, ...] = (32, 48, 64, 64),
+                 text_features: int = 64) -> None:
+        super().__init__()
+        h, w = image_hw
+        if h % LOCATOR_STRIDE or w % LOCATOR_STRIDE:
+            raise ValueError(f"the locator needs an image size divisible by {LOCATOR_STRIDE}, got {w}x{h}")
+        if len(channels) < 3 or any(c % 8 for c in channels):
+            raise ValueError("locator channels: at least 3 blocks, each a multiple of 8 (GroupNorm of 8)")
+        self.image_hw = (h, w)
+        self.grid = (h // LOCATOR_STRIDE, w // LOCATOR_STRIDE)
+        self.text = nn.Sequential(nn.Linear(text_dim, text_features), nn.LayerNorm(text_features), nn.SiLU())
+        blocks = [FiLMConv(5, channels[0], text_features, stride=2), FiLMConv(channels[0], channels[1], text_features, stride=2)]
+        for i in range(2, len(channels)):  # growing dilation: the context a colour and an object need (~55 px)
+            blocks.append(FiLMConv(channels[i - 1], channels[i], text_features, dilation=2 ** (i - 1)))
+        self.blocks = nn.ModuleList(blocks)
+        self.head = nn.Conv2d(channels[-1] + 2, 4, 1)  # score, offset u, offset v, log depth
+
+    def forward(self, image: torch.Tensor, instruction: torch.Tensor) -> LocatorOutput:
+        dtype = self.head.weight.dtype
+        x = image.to(dtype) / 255.0 if image.dtype == torch.uint8 else image.to(dtype)
+        if tuple(x.shape[-2:]) != self.image_hw:
+            raise ValueError(f"locator image {tuple(x.shape[-2:])} is not the configured {self.image_hw}")
+        b = x.shape[0]
+        x = torch.cat([x - 0.5, coord_channels(b, *self.image_hw, x.device, dtype)], 1)
+        t = self.text(instruction.to(dtype))
+        for blk in self.blocks:
+            x = blk(x, t)
+        gh, gw = self.grid
+        y = self.head(torch.cat([x, coord_channels(b, gh, gw, x.device, dtype)], 1)).float().flatten(2)  # (B, 4, n)
+        return LocatorOutput(logits=y[:, 0], offset=y[:, 1:3].transpose(1, 2), log_depth=y[:, 3])
+
+    # ----------------------------------------------------------------- cells and points
+    def cell_centres(self, cells: torch.Tensor) -> torch.Tensor:
+        """(B, 2) normalised (u, v) of the centres of cells (B,)."""
+        gh, gw = self.grid
+        return torch.stack([(cells % gw).float() + 0.5, torch.div(cells, gw, rounding_mode="floor").float() + 0.5], -1) \
+            / torch.tensor([gw, gh], dtype=torch.float32, device=cells.device)
+
+    def cell_of(self, uv: torch.Tensor) -> torch.Tensor:
+        """(B,) the cell holding normalised points ``uv`` (B, 2) (clamped into the image)."""
+        gh, gw = self.grid
+        c = (uv[:, 0].float() * gw).floor().clamp(0, gw - 1).long()
+        r = (uv[:, 1].float() * gh).floor().clamp(0, gh - 1).long()
+        return r * gw + c
+
+    def _cell_size(self, device: torch.device) -> torch.Tensor:
+        gh, gw = self.grid
+        return torch.tensor([1.0 / gw, 1.0 / gh], device=device)
+
+    def point(self, out: LocatorOutput) -> torch.Tensor:
+        """(B, 2) normalised point: the best cell's centre plus its offset."""
+        cell = out.logits.argmax(1)
+        off = out.offset.gather(1, cell[:, None, None].expand(-1, 1, 2)).squeeze(1)
+        uv = self.cell_centres(cell) + off.clamp(-1.0, 1.0) * self._cell_size(off.device)
+        return uv.clamp(0.0, 1.0)
+
+    def log_depth_at(self, out: LocatorOutput, uv: torch.Tensor) -> torch.Tensor:
+        """(B,) log depth of the cells holding ``uv`` (B, 2)."""
+        return out.log_depth.gather(1, self.cell_of(uv)[:, None]).squeeze(1)
+
+    def loss(self, out: LocatorOutput, uv: torch.Tensor, z: torch.Tensor, depth_weight: float = 1.0
+             ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Cross-entropy over the cells against the labelled cell, plus L1 on the offset and on log depth
+        there (rows are labelled points only: ``uv`` (B, 2) normalised, ``z`` (B,) depth in m)."""
+        target = self.cell_of(uv)
+        ce = F.cross_entropy(out.logits, target)
+        want = (uv.float() - self.cell_centres(target)) / self._cell_size(uv.device)
+        off = out.offset.gather(1, target[:, None, None].expand(-1, 1, 2)).squeeze(1)
+        l_off = (off - want).abs().mean()
+        l_depth = (out.log_depth.gather(1, target[:, None]).squeeze(1) - z.float().clamp_min(1e-3).log()).abs().mean()
+        gh, gw = self.grid
+        px = ((self.point(out).detach() - uv.float()) * torch.tensor([gw, gh], device=uv.device) * LOCATOR_STRIDE).norm(dim=1)
+        metrics = {"loss/locator": float(ce.detach()), "loss/locator_offset": float(l_off.detach()),
+                   "loss/locator_depth": float(l_depth.detach()), "locator/err_px": float(px.mean()),
+                   "locator/acc": float((out.logits.detach().argmax(1) == target).float().mean())}
+        return ce + l_off + depth_weight * l_depth, metrics
