@@ -28,16 +28,19 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.policy.model.reach_prior import instruction_ids
+
 #: what a cached sample keeps: the locator's input and its labels
-KEYS = ("head_image", "instruction", "point_uv", "point_valid", "point_xyz", "head_k")
+KEYS = ("head_image", "point_uv", "point_valid", "point_xyz", "head_k")
 
 
 class LocatorData:
-    """The transformed head frames, instruction features and labels of every sample (uint8 frames:
+    """The transformed head frames, instruction tokens and labels of every sample (uint8 frames:
     36 KiB a sample at 128x96), and for held-out samples the backbone pointer's 3-D point."""
 
     def __init__(self, model: Any, tf: Any) -> None:
         self.model, self.tf = model, tf
+        self.length = model.config.inputs.max_instruction_tokens + 16  # the instruction and the chat tail
         self.parts: list[dict[str, torch.Tensor]] = []
         self.tags: list[str] = []
 
@@ -45,7 +48,9 @@ class LocatorData:
         batch = self.tf.collate([self.tf(s) for s in samples])
         with torch.no_grad():
             part = {k: batch[k] for k in KEYS if k in batch}
-            part["instruction"] = self.model.instruction_features(batch).half()
+            ids, mask = instruction_ids(batch["input_ids"], batch["attention_mask"],
+                                        self.model.config.backbone.proprio_token_id, self.length)
+            part["instruction_ids"], part["instruction_mask"] = ids.to(torch.int32), mask
             n = len(samples)
             part["pointer_uv"], part["pointer_xyz"] = torch.full((n, 2), float("nan")), torch.full((n, 3), float("nan"))
             if score_pointer:
@@ -76,7 +81,8 @@ def locate(model: Any, data: dict[str, torch.Tensor], idx: torch.Tensor, gen: to
     """(locator output, (B, 3, H, W) float input) of rows ``idx``; augmented when ``gen`` is given."""
     img = data["head_image"][idx]
     x = augment(img, gen) if gen is not None else img.float() / 255.0
-    return model.locator(x, data["instruction"][idx].float()), x
+    tokens = model.embed_instruction(data["instruction_ids"][idx].long())
+    return model.locator(x, tokens, data["instruction_mask"][idx]), x
 
 
 def score(model: Any, data: dict[str, torch.Tensor], rows: np.ndarray, w: int, h: int) -> dict[str, np.ndarray]:
@@ -171,6 +177,9 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--cache", default="", help="save the samples here, or load them if the file exists")
+    ap.add_argument("--extend", action="store_true",
+                    help="with an existing --cache: add the fresh scenes of --tasks, --scenes and --scene-seed0 to it "
+                         "(training samples only; the cache file is left as it was)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
@@ -183,12 +192,14 @@ def main() -> None:
     tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
     w, h = cfg.inputs.image_width, cfg.inputs.image_height
     t0 = time.perf_counter()
+    store = LocatorData(model, tf)
     if args.cache and Path(args.cache).exists():
         saved = torch.load(args.cache)
         data, tags = saved["data"], np.asarray(saved["tags"])
         print(f"loaded {len(tags)} samples from {args.cache}")
-    else:
-        store = LocatorData(model, tf)
+    if args.extend and not (args.cache and Path(args.cache).exists()):
+        raise SystemExit("--extend adds to an existing --cache")
+    if args.extend or not (args.cache and Path(args.cache).exists()):
 
         def fill(source: Iterable[tuple[str, dict]], name: str, score_pointer: bool) -> None:
             buf: list[tuple[str, dict]] = []
@@ -213,15 +224,20 @@ def main() -> None:
         held = range(args.heldout_seed0, args.heldout_seed0 + args.heldout)
         if set(scenes) & set(held):
             raise SystemExit("--scene-seed0 overlaps the held-out seeds")
-        fill(((f"heldout/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, held, 1)), "held-out scenes", True)
-        if args.heldout_shards:
-            fill(demo_frames(args.heldout_shards, "heldout"), "held-out demonstration frames", True)
-        if args.shards:
-            fill(demo_frames(args.shards, "train"), "training demonstration frames", False)
+        if not args.extend:
+            fill(((f"heldout/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, held, 1)), "held-out scenes", True)
+            if args.heldout_shards:
+                fill(demo_frames(args.heldout_shards, "heldout"), "held-out demonstration frames", True)
+            if args.shards:
+                fill(demo_frames(args.shards, "train"), "training demonstration frames", False)
         fill(((f"train/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, scenes, 0)), "training scenes", False)
-        data, tags = store.finish(), np.asarray(store.tags)
-        if args.cache:
-            torch.save({"data": data, "tags": list(tags)}, args.cache)
+        if args.extend:
+            more = store.finish()
+            data, tags = {k: torch.cat([data[k], more[k]]) for k in data}, np.concatenate([tags, np.asarray(store.tags)])
+        else:
+            data, tags = store.finish(), np.asarray(store.tags)
+            if args.cache:
+                torch.save({"data": data, "tags": [str(t) for t in tags]}, args.cache)
     train = np.flatnonzero(np.char.startswith(tags, "train/"))
     size = sum(v.numel() * v.element_size() for v in data.values())
     print(f"samples: {len(tags)} ({len(train)} for training), {size / 2**20:.0f} MiB, {time.perf_counter() - t0:.0f} s")
