@@ -28,19 +28,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.policy.model.reach_prior import instruction_ids
-
 #: what a cached sample keeps: the locator's input and its labels
-KEYS = ("head_image", "point_uv", "point_valid", "point_xyz", "head_k")
+KEYS = ("head_image", "instruction", "point_uv", "point_valid", "point_xyz", "head_k")
 
 
 class LocatorData:
-    """The transformed head frames, instruction tokens and labels of every sample (uint8 frames:
+    """The transformed head frames, instruction features and labels of every sample (uint8 frames:
     36 KiB a sample at 128x96), and for held-out samples the backbone pointer's 3-D point."""
 
     def __init__(self, model: Any, tf: Any) -> None:
         self.model, self.tf = model, tf
-        self.length = model.config.inputs.max_instruction_tokens + 16  # the instruction and the chat tail
         self.parts: list[dict[str, torch.Tensor]] = []
         self.tags: list[str] = []
 
@@ -48,9 +45,7 @@ class LocatorData:
         batch = self.tf.collate([self.tf(s) for s in samples])
         with torch.no_grad():
             part = {k: batch[k] for k in KEYS if k in batch}
-            ids, mask = instruction_ids(batch["input_ids"], batch["attention_mask"],
-                                        self.model.config.backbone.proprio_token_id, self.length)
-            part["instruction_ids"], part["instruction_mask"] = ids.to(torch.int32), mask
+            part["instruction"] = self.model.instruction_features(batch).half()
             n = len(samples)
             part["pointer_uv"], part["pointer_xyz"] = torch.full((n, 2), float("nan")), torch.full((n, 3), float("nan"))
             if score_pointer:
@@ -81,8 +76,7 @@ def locate(model: Any, data: dict[str, torch.Tensor], idx: torch.Tensor, gen: to
     """(locator output, (B, 3, H, W) float input) of rows ``idx``; augmented when ``gen`` is given."""
     img = data["head_image"][idx]
     x = augment(img, gen) if gen is not None else img.float() / 255.0
-    tokens = model.embed_instruction(data["instruction_ids"][idx].long())
-    return model.locator(x, tokens, data["instruction_mask"][idx]), x
+    return model.locator(x, data["instruction"][idx].float()), x
 
 
 def score(model: Any, data: dict[str, torch.Tensor], rows: np.ndarray, w: int, h: int) -> dict[str, np.ndarray]:

@@ -34,13 +34,6 @@ def _scenes(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, t
     return img, centres[0], centres[1], depth[0], depth[1]
 
 
-def _tokens(words: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A three-token instruction per row: filler, the colour word, filler (and a padded fourth)."""
-    filler = torch.full_like(words, 0.1)
-    tokens = torch.stack([filler, words, filler, torch.zeros_like(words)], 1)
-    return tokens, torch.tensor([True, True, True, False]).expand(len(words), -1)
-
-
 def test_the_locator_learns_to_find_the_instructed_object_to_a_pixel():
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
@@ -52,15 +45,15 @@ def test_the_locator_learns_to_find_the_instructed_object_to_a_pixel():
         which = torch.randint(0, 2, (32,), generator=gen)
         uv = torch.where(which[:, None] == 0, red, blue)
         z = torch.where(which == 0, z_red, z_blue)
-        loss, _ = loc.loss(loc(img, *_tokens(words[which])), uv, z)
+        loss, _ = loc.loss(loc(img, words[which]), uv, z)
         opt.zero_grad()
         loss.backward()
         opt.step()
     loc.eval()
     img, red, blue, z_red, _ = _scenes(64, gen)
     with torch.no_grad():
-        out_red = loc(img, *_tokens(words[[0] * 64]))
-        out_blue = loc(img, *_tokens(words[[1] * 64]))
+        out_red = loc(img, words[[0] * 64])
+        out_blue = loc(img, words[[1] * 64])
     px = torch.tensor([W, H])
     err_red = ((loc.point(out_red) - red) * px).norm(dim=1)
     err_blue = ((loc.point(out_blue) - blue) * px).norm(dim=1)
@@ -78,7 +71,7 @@ def test_cells_and_points_are_consistent():
     with pytest.raises(ValueError, match="divisible"):
         PointLocator(text_dim=4, image_hw=(30, 48))
     with pytest.raises(ValueError, match="configured"):
-        loc(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), torch.zeros(1, 2, 4), torch.ones(1, 2, dtype=torch.bool))
+        loc(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), torch.zeros(1, 4))
 
 
 def _model():
@@ -161,22 +154,3 @@ def test_a_locator_needs_the_reach():
     cfg.act_point.locator_channels = (16, 20, 24)
     with pytest.raises(ValueError, match="multiple of 8"):
         cfg.validate()
-
-
-def test_the_locator_reads_the_instruction_tokens_and_ignores_padding():
-    cfg, tf, model = _model()
-    model.enable_locator()
-    rng = np.random.default_rng(4)
-    a, b = raw_sample(cfg, rng, training=False), raw_sample(cfg, rng, training=False)
-    c = raw_sample(cfg, rng, training=False, instruction="press the yellow button with the left hand")
-    batch = tf.collate([tf(a), tf(b), tf(c)])
-    tokens, mask = model.instruction_tokens(batch)
-    n = int(mask[0].sum())
-    assert torch.equal(mask[0], mask[1]) and torch.allclose(tokens[0], tokens[1]), "the same instruction, other frames"
-    assert int(mask[2].sum()) != n or not torch.allclose(tokens[2, :n], tokens[0, :n])
-    longer, longer_mask = model.instruction_tokens(batch, length=tokens.shape[1] + 7)
-    assert not longer_mask[:, tokens.shape[1]:].any()
-    with torch.no_grad():
-        t1 = model.locator.text(tokens, mask)
-        t2 = model.locator.text(longer, longer_mask)
-    assert torch.allclose(t1, t2, atol=1e-6), "padding does not change what the locator reads"

@@ -337,7 +337,7 @@ class ActPointConfig:
     reach_prior_flow_scale: float = 1.0
     #: with ``reach``: a point locator (:mod:`services.policy.model.locator`), a small convolutional
     #: network on the head camera's current frame at full input resolution, FiLM-conditioned on the
-    #: instruction's token embeddings (attention-pooled), gives the point (4-px cells plus a sub-cell offset) and
+    #: instruction's bag of token embeddings, gives the point (4-px cells plus a sub-cell offset) and
     #: its depth in place of the backbone's pointer and depth head. Why: the pointer's 16-px tokens
     #: miss the small objects on new layouts by 10-18 px, and the reach prior presses the neighbouring
     #: button on that error; with the true pixel it presses 10 of 20 instead of 1 (session 38).

@@ -5,8 +5,8 @@ on new layouts it misses the small objects by 10-18 px (sessions 35-38), and the
 lands with the exact point (the button 7 of 8), presses the neighbouring button on that error. A
 convolution is translation-equivariant, so what it learns about a red cube at one place holds at
 every other, and a scene costs the simulator ~60 ms to build: thousands of labelled layouts are
-cheap. The locator reads the current head frame at full input resolution and the instruction's token
-embeddings, attention-pooled (FiLM in every block: which object, which colour), and gives, per 4-px cell, a score,
+cheap. The locator reads the current head frame at full input resolution and the instruction's bag of
+token embeddings (FiLM in every block: which object, which colour), and gives, per 4-px cell, a score,
 a sub-cell offset and the log depth there. The backbone and its pointer are untouched: the locator's
 point and depth replace theirs where the expert and the reach prior read them.
 """
@@ -28,26 +28,6 @@ class LocatorOutput:
     logits: torch.Tensor  # (B, n) score of every cell, row-major over the (H/4, W/4) grid
     offset: torch.Tensor  # (B, n, 2) the point's offset from each cell's centre, in cell units (u, v)
     log_depth: torch.Tensor  # (B, n) log depth (m) along the camera's +z at each cell
-
-
-class TextPool(nn.Module):
-    """(B, L, D) token embeddings and (B, L) mask -> (B, F): attention pooling with a few learned queries.
-    Why not their mean: an instruction is 10-35 tokens and the colour that names the object is one
-    of them; a query can find it whatever the instruction's length (the mean dilutes it 10-35x)."""
-
-    def __init__(self, text_dim: int, out_features: int, queries: int = 4, width: int = 64) -> None:
-        super().__init__()
-        self.key, self.value = nn.Linear(text_dim, width), nn.Linear(text_dim, width)
-        self.queries = nn.Parameter(torch.randn(queries, width) * width ** -0.5)
-        self.out = nn.Sequential(nn.Linear(queries * width, out_features), nn.LayerNorm(out_features), nn.SiLU())
-
-    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        k, v = self.key(tokens), self.value(tokens)
-        mask = mask.bool().clone()
-        mask[:, 0] |= ~mask.any(1)  # a row without tokens attends to its first position (zeros)
-        att = torch.einsum("qd,bld->bql", self.queries, k) * k.shape[-1] ** -0.5
-        att = att.masked_fill(~mask[:, None], float("-inf")).softmax(-1)
-        return self.out(torch.einsum("bql,bld->bqd", att, v).flatten(1))
 
 
 class FiLMConv(nn.Module):
@@ -75,8 +55,7 @@ def coord_channels(b: int, h: int, w: int, device: torch.device, dtype: torch.dt
 
 
 class PointLocator(nn.Module):
-    """(B, 3, H, W) uint8 head frame + the instruction's token embeddings -> :class:`LocatorOutput` on the
-    (H/4, W/4) grid."""
+    """(B, 3, H, W) uint8 head frame + (B, D) instruction bag -> :class:`LocatorOutput` on the (H/4, W/4) grid."""
 
     def __init__(self, text_dim: int, image_hw: tuple[int, int], channels: tuple[int, ...] = (32, 48, 64, 64),
                  text_features: int = 64) -> None:
@@ -88,23 +67,21 @@ class PointLocator(nn.Module):
             raise ValueError("locator channels: at least 3 blocks, each a multiple of 8 (GroupNorm of 8)")
         self.image_hw = (h, w)
         self.grid = (h // LOCATOR_STRIDE, w // LOCATOR_STRIDE)
-        self.text = TextPool(text_dim, text_features)
+        self.text = nn.Sequential(nn.Linear(text_dim, text_features), nn.LayerNorm(text_features), nn.SiLU())
         blocks = [FiLMConv(5, channels[0], text_features, stride=2), FiLMConv(channels[0], channels[1], text_features, stride=2)]
         for i in range(2, len(channels)):  # growing dilation: the context a colour and an object need (~55 px)
             blocks.append(FiLMConv(channels[i - 1], channels[i], text_features, dilation=2 ** (i - 1)))
         self.blocks = nn.ModuleList(blocks)
         self.head = nn.Conv2d(channels[-1] + 2, 4, 1)  # score, offset u, offset v, log depth
 
-    def forward(self, image: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> LocatorOutput:
-        """``image`` (B, 3, H, W) uint8 (or float in [0, 1]); ``tokens`` (B, L, D) the instruction's token
-        embeddings and ``mask`` (B, L) which of them are real."""
+    def forward(self, image: torch.Tensor, instruction: torch.Tensor) -> LocatorOutput:
         dtype = self.head.weight.dtype
         x = image.to(dtype) / 255.0 if image.dtype == torch.uint8 else image.to(dtype)
         if tuple(x.shape[-2:]) != self.image_hw:
             raise ValueError(f"locator image {tuple(x.shape[-2:])} is not the configured {self.image_hw}")
         b = x.shape[0]
         x = torch.cat([x - 0.5, coord_channels(b, *self.image_hw, x.device, dtype)], 1)
-        t = self.text(tokens.to(dtype), mask)
+        t = self.text(instruction.to(dtype))
         for blk in self.blocks:
             x = blk(x, t)
         gh, gw = self.grid

@@ -45,7 +45,7 @@ from services.policy.model.locator import LocatorOutput, PointLocator
 from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, guided_euler_sample, rtc_noisy_inputs,
                                         sample_delay, sample_eta, slow_prefix)
 from services.policy.model.reach import backproject, reach_features
-from services.policy.model.reach_prior import ReachPrior, instruction_bag, instruction_ids, prior_loss
+from services.policy.model.reach_prior import ReachPrior, instruction_bag, prior_loss
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
 
 BACKBONE_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "camera_present", "proprio")
@@ -122,20 +122,7 @@ class EgoSteerPolicy(nn.Module):
             raise ValueError("this checkpoint has no point locator (act_point.locator is false)")
         if "head_image" not in batch:
             raise KeyError("act_point.locator reads 'head_image' (the transform writes it when act_point.locator is set)")
-        return self.locator(batch["head_image"].to(self.device), *self.instruction_tokens(batch))
-
-    def instruction_tokens(self, batch: dict[str, torch.Tensor], length: int | None = None
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
-        """((B, n, D) embeddings of the instruction's tokens (those the reach prior's bag averages), (B, n)
-        their mask); no gradient into the backbone."""
-        ids, mask = instruction_ids(batch["input_ids"].to(self.device), batch["attention_mask"].to(self.device),
-                                    self.config.backbone.proprio_token_id, length)
-        return self.embed_instruction(ids), mask
-
-    def embed_instruction(self, ids: torch.Tensor) -> torch.Tensor:
-        """(B, n, D) the backbone's (frozen) embeddings of token ids (B, n)."""
-        with torch.no_grad():
-            return self.backbone.embed_tokens(ids.to(self.device))
+        return self.locator(batch["head_image"].to(self.device), self.instruction_features(batch))
 
     def located_point(self, batch: dict[str, torch.Tensor], uv: torch.Tensor | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor, LocatorOutput]:

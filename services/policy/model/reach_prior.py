@@ -23,32 +23,11 @@ def instruction_bag(embeds: torch.Tensor, input_ids: torch.Tensor, attention_mas
     """(B, D) mean of the token embeddings ``embeds`` (B, L, D) after the last proprio placeholder:
     the instruction (and the fixed chat tail), never an image or the state. Rows without a proprio
     placeholder average every valid token."""
-    keep = instruction_mask(input_ids, attention_mask, proprio_token_id).float()[..., None]
-    return (embeds.float() * keep).sum(1) / keep.sum(1).clamp_min(1.0)
-
-
-def instruction_mask(input_ids: torch.Tensor, attention_mask: torch.Tensor, proprio_token_id: int) -> torch.Tensor:
-    """(B, L) bool: the valid tokens after the last proprio placeholder (the instruction and the chat tail)."""
     valid = attention_mask.bool()
     pos = torch.arange(input_ids.shape[1], device=input_ids.device).expand_as(input_ids)
     last = torch.where(input_ids == proprio_token_id, pos, torch.full_like(pos, -1)).amax(1, keepdim=True)
-    return valid & (pos > last)
-
-
-def instruction_ids(input_ids: torch.Tensor, attention_mask: torch.Tensor, proprio_token_id: int,
-                    length: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """((B, n) the tokens of :func:`instruction_mask` moved to the front, (B, n) their mask): n the
-    longest row's count, or ``length`` (longer rows are cut)."""
-    keep = instruction_mask(input_ids, attention_mask, proprio_token_id)
-    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)
-    n = int(keep.sum(1).max()) if length is None else length
-    ids = input_ids.gather(1, order)[:, :n]
-    mask = keep.gather(1, order)[:, :n]
-    if ids.shape[1] < n:
-        pad = n - ids.shape[1]
-        ids = torch.nn.functional.pad(ids, (0, pad))
-        mask = torch.nn.functional.pad(mask, (0, pad))
-    return torch.where(mask, ids, torch.zeros_like(ids)), mask
+    keep = (valid & (pos > last)).float()[..., None]
+    return (embeds.float() * keep).sum(1) / keep.sum(1).clamp_min(1.0)
 
 
 def mlp_body(in_dim: int, hidden: int, layers: int, dropout: float) -> nn.Sequential:
