@@ -165,7 +165,7 @@ def test_pointer_loss_joins_the_joint_loss_and_its_head_is_saved(run, shard_sets
 
 
 def test_a_run_adds_the_act_point_and_the_reach_to_a_policy_without_them(run, shard_sets, tmp_path):
-    """The pointer head, the depth head, the reach embedding, gains and prior start fresh from an older
+    """The pointer head, the depth head, the reach embedding, gains, prior and locator start fresh from an older
     checkpoint; the depth head learns at the expert's rate (a part new to the backbone)."""
     from services.policy.model import load_checkpoint
     from services.trainer.schedule import module_group
@@ -173,7 +173,7 @@ def test_a_run_adds_the_act_point_and_the_reach_to_a_policy_without_them(run, sh
     over = {"optim.steps": 2, "init.checkpoint": str(run[0].checkpoint),
             "model.overrides": {"backbone": {"point_head_dim": 16},
                                 "act_point": {"enabled": True, "reach": True, "reach_direction": True,
-                                              "reach_fraction": True, "reach_prior": True}}}
+                                              "reach_fraction": True, "reach_prior": True, "locator": True}}}
     result = train(base_config(tmp_path / "reach", {"a": shard_sets["a"]}, **over))
     served = load_checkpoint(result.checkpoint)
     assert served.config.act_point.reach_direction and served.config.act_point.reach_fraction
@@ -182,4 +182,6 @@ def test_a_run_adds_the_act_point_and_the_reach_to_a_policy_without_them(run, sh
     assert module_group("point_depth.weight") == "action_expert"
     assert served.model.reach_prior is not None and module_group("reach_prior.out.weight") == "action_expert"
     assert "loss/reach_prior" in read_metrics(result.run_dir)[-1]
+    assert served.model.locator is not None and module_group("locator.head.weight") == "action_expert"
+    assert served.transform.config.act_point.locator, "the served transform writes the locator's head frame"
     assert math.isfinite(read_metrics(result.run_dir)[-1]["loss"])
