@@ -74,3 +74,11 @@ def deterministic_chunk(model: Any, tf: Any, item: dict[str, Any], point: torch.
     with torch.no_grad():
         a = model.sample_actions(tf.collate([item]), noise=torch.zeros(1, h, 48), point=point).actions
     return tf.decode_actions(a[0].numpy(), item["state_t"])
+
+
+def warmup_cosine(opt: torch.optim.Optimizer, steps: int, warmup: int = 100, floor: float = 0.1
+                  ) -> torch.optim.lr_scheduler.LambdaLR:
+    """The refit scripts' learning-rate schedule: linear warm-up over ``warmup`` steps, then a cosine
+    from the full rate down to ``floor`` of it at ``steps``."""
+    return torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warmup) * (floor + (1 - floor) * 0.5 * (1 + np.cos(np.pi * min(s, steps) / max(1, steps)))))

@@ -211,7 +211,7 @@ def row_weights(cache: dict[str, torch.Tensor], tasks: list[str], spec: str) -> 
 
 
 def main() -> None:
-    from demo_episodes import demo_episodes, demo_parser, load_policy
+    from demo_episodes import demo_episodes, demo_parser, load_policy, warmup_cosine
 
     ap = demo_parser(__doc__)
     ap.add_argument("--stride", type=int, default=1, help="cache every stride-th frame")
@@ -267,8 +267,7 @@ def main() -> None:
     expert = model.action_expert
     expert.train()
     opt = torch.optim.AdamW(expert.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, args.steps) / max(args.steps, 1)))))
+    sched = warmup_cosine(opt, args.steps)
     t0, run = time.perf_counter(), []
     for step in range(args.steps):
         idx = (torch.randint(0, N, (args.batch_size,), generator=gen) if weights is None

@@ -129,11 +129,12 @@ def report(model: Any, data: dict[str, torch.Tensor], tags: np.ndarray, w: int, 
 def train_locator(model: Any, data: dict[str, torch.Tensor], train: np.ndarray, steps: int, batch_size: int,
                   lr: float, depth_weight: float) -> None:
     """AdamW on the locator alone (cosine to a tenth, 100 warm-up steps), labelled rows only."""
+    from demo_episodes import warmup_cosine
+
     loc = model.locator
     train = train[data["point_valid"][torch.as_tensor(train)].bool().numpy()]
     opt = torch.optim.AdamW(loc.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / max(1, steps)))))
+    sched = warmup_cosine(opt, steps)
     gen = torch.Generator().manual_seed(0)
     loc.train()
     t0, run = time.perf_counter(), []

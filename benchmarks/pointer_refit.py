@@ -283,6 +283,8 @@ def train_free_layers(model: Any, pc: PrefixCache | InputCache, cache: dict[str,
     """Train ``pc.free_modules()`` (the layers above the expert's, or with ``--whole`` the whole backbone)
     and the pointer's offset and depth heads on the cached ``train`` rows with the trainer's act-point
     loss; everything else stays frozen."""
+    from demo_episodes import warmup_cosine
+
     free = pc.free_modules()
     free += [m for m in (model.point_offset, model.point_depth, model.point_depth_slope) if m is not None]
     params = [p for m in free for p in m.parameters()]
@@ -293,8 +295,7 @@ def train_free_layers(model: Any, pc: PrefixCache | InputCache, cache: dict[str,
     print(f"free: {pc.describe()} ({sum(p.numel() for p in params):,} parameters); "
           f"the expert reads layers {sorted(set(model.action_expert.layer_map))}")
     opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / max(1, steps)))))
+    sched = warmup_cosine(opt, steps)
     gen = torch.Generator().manual_seed(0)
     t1, run, acc = time.perf_counter(), [], []
     for layer in free:
