@@ -41,9 +41,9 @@ from torch import nn
 from services.policy.model.action_expert import ActionExpert
 from services.policy.model.backbone import BackboneOutput, EgoSteerBackbone
 from services.policy.model.config import EgoSteerConfig, get_config
-from services.policy.model.locator import LocatorOutput, PointLocator
 from services.policy.model.flow import (cfm_loss, drift_prefix, euler_sample, guided_euler_sample, rtc_noisy_inputs,
                                         sample_delay, sample_eta, slow_prefix)
+from services.policy.model.locator import LocatorOutput, PointLocator
 from services.policy.model.reach import backproject, reach_features
 from services.policy.model.reach_prior import ReachPrior, instruction_bag, prior_loss
 from services.policy.model.world_model import DinoTeacher, WorldModelExpert, world_model_loss
@@ -272,9 +272,6 @@ class EgoSteerPolicy(nn.Module):
         """(B, 14) reach features of normalised points ``uv`` (B, 2) at the depth the head predicts for
         them (:meth:`point_log_depth`), or of camera-frame points ``xyz`` (B, 3) where given (rows with
         NaN fall back)."""
-        missing = [k for k in ("head_k", "state_t") if k not in batch]
-        if missing:
-            raise KeyError(f"act_point.reach needs {missing} in the batch (the transform writes them)")
         depth = self.point_log_depth(uv, log_depth.detach(), None if slope is None else slope.detach()).exp()
         return self._reach_at(uv, depth, batch, xyz)
 
