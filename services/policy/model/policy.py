@@ -116,19 +116,21 @@ class EgoSteerPolicy(nn.Module):
             self.locator = self._new_locator().to(w.device).train(self.training)
         return self.locator
 
-    def locate(self, batch: dict[str, torch.Tensor]) -> LocatorOutput:
-        """The locator's scores, offsets and depths on the batch's ``head_image`` (the transform writes it)."""
+    def locate(self, batch: dict[str, torch.Tensor], instruction: torch.Tensor | None = None) -> LocatorOutput:
+        """The locator's scores, offsets and depths on the batch's ``head_image`` (the transform writes it);
+        ``instruction``: the batch's :meth:`instruction_features`, where the caller has them already."""
         if self.locator is None:
             raise ValueError("this checkpoint has no point locator (act_point.locator is false)")
         if "head_image" not in batch:
             raise KeyError("act_point.locator reads 'head_image' (the transform writes it when act_point.locator is set)")
-        return self.locator(batch["head_image"].to(self.device), self.instruction_features(batch))
+        text = self.instruction_features(batch) if instruction is None else instruction
+        return self.locator(batch["head_image"].to(self.device), text)
 
-    def located_point(self, batch: dict[str, torch.Tensor], uv: torch.Tensor | None = None
-                      ) -> tuple[torch.Tensor, torch.Tensor, LocatorOutput]:
+    def located_point(self, batch: dict[str, torch.Tensor], uv: torch.Tensor | None = None,
+                      instruction: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, LocatorOutput]:
         """((B, 2) the locator's point, or ``uv`` where given; (B,) the locator's depth (m) there; its output);
         samples without a head camera get the image centre."""
-        out = self.locate(batch)
+        out = self.locate(batch, instruction)
         est = self.locator.point(out).detach() if uv is None else uv.to(self.device, torch.float32)
         has_head = batch["camera_present"].to(self.device).bool()[:, list(self.config.inputs.cameras).index("head")]
         est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
@@ -551,17 +553,19 @@ class EgoSteerPolicy(nn.Module):
         if point is not None and not self.config.act_point.enabled:
             raise ValueError("this checkpoint has no act point (act_point.enabled is false)")
         reach = None
+        # the locator and the prior read the same instruction features: computed once per request
+        instr = self.instruction_features(batch) if self.locator is not None or self.reach_prior is not None else None
         if self.config.act_point.enabled:
             given = None if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
             if self.locator is not None:  # the locator's point and depth, or its depth at a given point
-                point, depth, _ = self.located_point(batch, given)
+                point, depth, _ = self.located_point(batch, given, instr)
                 reach = self._reach_at(point, depth, batch)
             else:
                 _, est, log_depth, keys = self._pointer_keys(kv, batch)
                 point = est if given is None else given
                 if log_depth is not None:
                     reach = self.reach_of(point, log_depth, batch, slope=self.depth_slopes(keys))
-        prior = self.prior_of(reach, self.instruction_features(batch)) if self.reach_prior is not None else None
+        prior = self.prior_of(reach, instr) if self.reach_prior is not None else None
         dtype = self.action_expert.action_in.weight.dtype
         if noise is None:
             noise = fcfg.noise_scale(noise_scale) * torch.randn((B, h, A), device=dev, generator=generator, dtype=torch.float32)
