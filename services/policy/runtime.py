@@ -210,6 +210,8 @@ class PolicyRuntime:
         self.prefix_mode = prefix_mode
         #: (start step, absolute camera-frame plan (h, 48), instruction) of the last chunk, for "guided"
         self._plan: tuple[int, np.ndarray, str] | None = None
+        # the locator's last point and its instruction (act_point.locator_track_px): the next frame's track
+        self._track: tuple[str, tuple[float, float]] | None = None
         self.device, self.dtype = _pick_device(device, dtype)
         if isinstance(checkpoint, LoadedCheckpoint):
             ck = checkpoint
@@ -317,6 +319,7 @@ class PolicyRuntime:
             self.states = StateHistory(self.states.keep_steps)
             self.instruction = None
             self._plan = None
+            self._track = None
 
     def check_request(self, req: InferenceRequest) -> None:
         """The cheap checks a server runs in its callback before queueing a request."""
@@ -442,7 +445,7 @@ class PolicyRuntime:
                     batch, prefix=prefix, delay=k if conditioned else 0, num_steps=self.num_steps,
                     generator=generator, noise_scale=self.noise_scale,
                     point=None if req.point is None else torch.tensor([req.point], dtype=torch.float32),
-                    guide=guide,
+                    guide=guide, point_hint=self._point_hint(sample["instruction"]),
                 )
             except Exception as e:
                 self.rejects["inference_error"] += 1
@@ -461,6 +464,8 @@ class PolicyRuntime:
             raise RequestError("inference_error", "non-finite actions")
         if self.prefix_mode == "guided" and record:
             self._plan = (req.step, to_absolute(state_t, rel), sample["instruction"])
+        if record and req.point is None and out.point is not None:
+            self._track = (sample["instruction"], (float(out.point[0, 0]), float(out.point[0, 1])))
         t2 = time.perf_counter()
         timing = {
             "preprocess_ms": (t1 - t0) * 1e3,
@@ -491,6 +496,14 @@ class PolicyRuntime:
             timing=StageTiming(**timing),
             point=tuple(float(x) for x in out.point[0].tolist()) if out.point is not None else None,
         )
+
+    def _point_hint(self, instruction: str) -> torch.Tensor | None:
+        """(1, 2) the locator's point on the previous chunk of this episode and instruction, for its
+        track (``act_point.locator_track_px``); None for the first chunk, a new instruction, or off."""
+        ap = self.config.act_point
+        if not (ap.locator and ap.locator_track_px > 0) or self._track is None or self._track[0] != instruction:
+            return None
+        return torch.tensor([self._track[1]], dtype=torch.float32)
 
     def _guide(self, req: InferenceRequest, state_t: np.ndarray, instruction: str
                ) -> tuple[torch.Tensor, torch.Tensor] | None:

@@ -74,6 +74,60 @@ def test_cells_and_points_are_consistent():
         loc(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), torch.zeros(1, 4))
 
 
+def test_a_track_keeps_the_point_near_the_previous_one():
+    from services.policy.model.locator import LocatorOutput
+
+    loc = PointLocator(text_dim=4, image_hw=(H, W))
+    n = loc.grid[0] * loc.grid[1]
+    far, near = 0, n - 1  # opposite corners: the best cell, and a look-alike scoring a little lower
+    logits = torch.full((3, n), -10.0)
+    logits[:, far], logits[:, near] = 5.0, 4.0
+    out = LocatorOutput(logits=logits, offset=torch.zeros(3, n, 2), log_depth=torch.zeros(3, n))
+    centres = loc.cell_centres(torch.tensor([far, near]))
+    assert torch.allclose(loc.point(out), centres[[0, 0, 0]]), "without a hint the best cell wins"
+    by_near = centres[1] + torch.tensor([2.0 / W, 1.0 / H])  # two pixels right, one down of the look-alike
+    hint = torch.stack([by_near, by_near, torch.tensor([float("nan")] * 2)])
+    got = loc.point(out, hint, track_px=8.0)
+    assert torch.allclose(got[:2], centres[[1, 1]]), "the point follows the previous frame's"
+    assert torch.allclose(got[2], centres[0]), "a row without a hint chooses afresh"
+    assert torch.allclose(loc.point(out, hint, track_px=0.0), centres[[0, 0, 0]]), "track 0: no track"
+    cfg = act_point_config(reach=True)
+    cfg.act_point.locator_track_px = -1.0
+    with pytest.raises(ValueError, match="locator_track_px"):
+        cfg.validate()
+
+
+def test_the_runtime_tracks_the_locators_point_within_an_episode(tmp_path):
+    from test_policy_act_point import _fed_runtime
+
+    from services.policy.protocol import InferenceRequest
+
+    cfg, _, model = _model()
+    model.enable_locator()
+    model.config.act_point.locator_track_px = 6.0
+    rt, state = _fed_runtime(model, model.config, tmp_path / "ck", np.random.default_rng(4))
+    seen: list = []
+    sample = rt.model.sample_actions
+
+    def spy(batch, **kw):
+        seen.append(kw.get("point_hint"))
+        return sample(batch, **kw)
+
+    rt.model.sample_actions = spy
+    first = rt.infer(InferenceRequest(robot_id="r", step=0, state=state))
+    rt.infer(InferenceRequest(robot_id="r", step=8, state=state))
+    assert seen[0] is None, "the first chunk of an episode chooses afresh"
+    assert torch.allclose(seen[1], torch.tensor([first.point])), "the next one follows the first's point"
+    rt.set_instruction("pick up the red cup")
+    third = rt.infer(InferenceRequest(robot_id="r", step=16, state=state))
+    assert seen[2] is None, "a new instruction names another object: no track"
+    rt.infer(InferenceRequest(robot_id="r", step=24, state=state, point=(0.2, 0.3)))
+    rt.infer(InferenceRequest(robot_id="r", step=32, state=state))
+    assert torch.allclose(seen[4], torch.tensor([third.point])), "a given point is not the locator's: not tracked"
+    rt.reset()
+    assert rt._point_hint("pick up the red cup") is None, "a reset forgets the track"
+
+
 def _model():
     cfg = act_point_config(teacher_p=0.0, reach=True)
     model = build_model(cfg, seed=0).eval()

@@ -344,6 +344,9 @@ class ActPointConfig:
     locator: bool = False
     locator_channels: tuple[int, ...] = (32, 48, 64, 64)
     locator_loss_weight: float = 1.0
+    #: served with a locator: the point follows the previous chunk's (a Gaussian of this many pixels
+    #: on the cell scores, ``PointLocator.point``); 0 chooses afresh on every frame
+    locator_track_px: float = 0.0
 
 
 @dataclass
@@ -416,6 +419,8 @@ class EgoSteerConfig:
             raise ValueError("act_point.locator gives the reach its point and depth: set act_point.reach")
         if ap.locator and (len(ap.locator_channels) < 3 or any(c < 8 or c % 8 for c in ap.locator_channels)):
             raise ValueError("act_point.locator_channels: at least 3 blocks, each a positive multiple of 8")
+        if ap.locator_track_px < 0:
+            raise ValueError("act_point.locator_track_px must be >= 0 (0: no track)")
         if ap.locator and (i.image_height % 4 or i.image_width % 4 or ap.locator_loss_weight < 0):
             raise ValueError("act_point.locator needs an image size divisible by 4 and locator_loss_weight >= 0")
         if ap.reach_site not in REACH_SITES:

@@ -106,9 +106,21 @@ class PointLocator(nn.Module):
         gh, gw = self.grid
         return torch.tensor([1.0 / gw, 1.0 / gh], device=device)
 
-    def point(self, out: LocatorOutput) -> torch.Tensor:
-        """(B, 2) normalised point: the best cell's centre plus its offset."""
-        cell = out.logits.argmax(1)
+    def point(self, out: LocatorOutput, hint: torch.Tensor | None = None, track_px: float = 0.0) -> torch.Tensor:
+        """(B, 2) normalised point: the best cell's centre plus its offset. With a ``hint`` (B, 2), the
+        point chosen on the previous frame (NaN rows: none), and ``track_px`` > 0, each cell's score
+        loses d^2 / (2 track_px^2), d its centre's distance in pixels from the hint: a track, so that a
+        hand covering the object or a look-alike scoring higher for a frame does not move the point."""
+        logits = out.logits
+        if hint is not None and track_px > 0:
+            h, w = self.image_hw
+            px = torch.tensor([w, h], dtype=torch.float32, device=logits.device)
+            centres = self.cell_centres(torch.arange(logits.shape[1], device=logits.device))  # (n, 2)
+            hint = hint.to(logits.device, torch.float32)
+            d2 = (((centres[None] - hint[:, None]) * px) ** 2).sum(-1)  # (B, n)
+            penalty = torch.nan_to_num(d2 / (2.0 * track_px ** 2), nan=0.0)
+            logits = logits - penalty
+        cell = logits.argmax(1)
         off = out.offset.gather(1, cell[:, None, None].expand(-1, 1, 2)).squeeze(1)
         uv = self.cell_centres(cell) + off.clamp(-1.0, 1.0) * self._cell_size(off.device)
         return uv.clamp(0.0, 1.0)

@@ -127,11 +127,14 @@ class EgoSteerPolicy(nn.Module):
         return self.locator(batch["head_image"].to(self.device), text)
 
     def located_point(self, batch: dict[str, torch.Tensor], uv: torch.Tensor | None = None,
-                      instruction: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, LocatorOutput]:
+                      instruction: torch.Tensor | None = None, hint: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor, LocatorOutput]:
         """((B, 2) the locator's point, or ``uv`` where given; (B,) the locator's depth (m) there; its output);
-        samples without a head camera get the image centre."""
+        samples without a head camera get the image centre. ``hint`` (B, 2): the previous frame's point,
+        which the choice follows by ``act_point.locator_track_px`` (:meth:`PointLocator.point`)."""
         out = self.locate(batch, instruction)
-        est = self.locator.point(out).detach() if uv is None else uv.to(self.device, torch.float32)
+        est = (self.locator.point(out, hint, self.config.act_point.locator_track_px).detach() if uv is None
+               else uv.to(self.device, torch.float32))
         has_head = batch["camera_present"].to(self.device).bool()[:, list(self.config.inputs.cameras).index("head")]
         est = torch.where(has_head[:, None], est, torch.full_like(est, 0.5))
         return est, self.locator.log_depth_at(out, est).detach().exp(), out
@@ -527,6 +530,7 @@ class EgoSteerPolicy(nn.Module):
         point: torch.Tensor | None = None,
         guide: tuple[torch.Tensor, torch.Tensor] | None = None,
         max_guidance: float = 5.0,
+        point_hint: torch.Tensor | None = None,
     ) -> SampleOutput:
         """Euler-integrate a chunk conditioned on a committed prefix of ``delay`` normalised actions.
 
@@ -537,6 +541,8 @@ class EgoSteerPolicy(nn.Module):
         would choose (``act_point`` checkpoints only). ``guide`` = (target (B, h, A) normalised
         actions, weights (h,)) samples the unconditioned chunk guided toward the earlier plan instead
         (inference-time RTC, :func:`~services.policy.model.flow.guided_euler_sample`; ``delay`` must be 0).
+        ``point_hint`` (B, 2): the locator's point on the previous chunk, which its choice follows
+        (``act_point.locator_track_px``; ignored without a locator or a track).
         """
         fcfg, h, A = self.config.flow, self.config.inputs.chunk_horizon, self.config.inputs.action_dim
         max_d = max(fcfg.train_max_delay, 0)
@@ -558,7 +564,8 @@ class EgoSteerPolicy(nn.Module):
         if self.config.act_point.enabled:
             given = None if point is None else point.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
             if self.locator is not None:  # the locator's point and depth, or its depth at a given point
-                point, depth, _ = self.located_point(batch, given, instr)
+                hint = None if point_hint is None else point_hint.to(dev, torch.float32).reshape(-1, 2).expand(B, 2)
+                point, depth, _ = self.located_point(batch, given, instr, hint)
                 reach = self._reach_at(point, depth, batch)
             else:
                 _, est, log_depth, keys = self._pointer_keys(kv, batch)
