@@ -334,7 +334,8 @@ class Evaluator:
                                  "execution": smooth.summary(),
                                  **({"closest_approach_m": state["closest"]} if "closest" in state else {}),
                                  **({"pointer_error_px": float(np.mean(state["pointer"])),
-                                     "pointer_within_16px": float(np.mean(np.asarray(state["pointer"]) <= 16.0))}
+                                     "pointer_within_16px": float(np.mean(np.asarray(state["pointer"]) <= 16.0)),
+                                     "pointer_errors_px": [round(float(e), 1) for e in state["pointer"]]}
                                     if state.get("pointer") else {})})
         except Exception as e:  # noqa: BLE001 - a crashed trial is a failed trial with its reason
             trial = Trial(task=task, category=category, seed=seed, success=False, progress=0.0, time_to_success_s=None,
