@@ -44,19 +44,30 @@ def instructed_hand(text: str) -> int:
     return HANDS.index(instructed_side(text))
 
 
+def hand_shape(proprio: torch.Tensor) -> torch.Tensor:
+    """(B, 30) the current normalised fingertips of both hands, in each wrist's own frame: how open
+    each hand is (the phase: reaching or holding), nothing of where the wrists are."""
+    from shared.layout import HAND_SLICES
+
+    now = proprio[:, -1].float()
+    return torch.cat([now[:, HAND_SLICES[h].fingertips] for h in HANDS], dim=1)
+
+
 def features(proprio: torch.Tensor, state_t: torch.Tensor, xyz: torch.Tensor, hand: torch.Tensor,
-             task: torch.Tensor, n_tasks: int, scale_m: float, site: str, state: bool = True) -> torch.Tensor:
+             task: torch.Tensor, n_tasks: int, scale_m: float, site: str, state: bool = True,
+             shape: bool = False) -> torch.Tensor:
     """(B, F): normalised state history (B, k, 48; zeros without ``state``: what the action expert
     is given directly), reach features of camera-frame points ``xyz`` (B, 3; NaN rows give zero
-    reach), one-hot hand and task."""
+    reach), one-hot hand and task; with ``shape`` also :func:`hand_shape`."""
     from services.policy.model.reach import reach_features
 
     ok = torch.isfinite(xyz).all(1, keepdim=True)
     reach = reach_features(torch.where(ok, xyz, torch.zeros_like(xyz)), state_t, scale_m, site)
     reach = torch.where(ok, reach, torch.zeros_like(reach))
     hist = proprio.flatten(1).float()
-    return torch.cat([hist if state else torch.zeros_like(hist), reach.float(), nn.functional.one_hot(hand, 2).float(),
-                      nn.functional.one_hot(task, n_tasks).float()], dim=1)
+    parts = [hist if state else torch.zeros_like(hist), reach.float(), nn.functional.one_hot(hand, 2).float(),
+             nn.functional.one_hot(task, n_tasks).float()]
+    return torch.cat(parts + ([hand_shape(proprio)] if shape else []), dim=1)
 
 
 class ChunkMLP(nn.Module):
@@ -141,7 +152,7 @@ def train(net: ChunkMLP, data: dict[str, torch.Tensor], f_all: torch.Tensor, arg
 
 
 def install(runtime: Any, net: ChunkMLP, ev_ref: dict[str, Any], tasks: list[str], scale_m: float, site: str,
-            state: bool = True) -> None:
+            state: bool = True, shape: bool = False) -> None:
     """Replace the runtime model's ``sample_actions`` with the MLP on the true act point."""
     from services.evaluation.evaluate import true_point_camera
     from services.policy.model.policy import SampleOutput
@@ -153,7 +164,7 @@ def install(runtime: Any, net: ChunkMLP, ev_ref: dict[str, Any], tasks: list[str
         xyz = torch.full((1, 3), float("nan")) if p is None else torch.tensor(p, dtype=torch.float32)[None]
         hand = torch.tensor([instructed_hand(sim.instruction)])
         task = torch.tensor([tasks.index(sim.task.name)])
-        f = features(batch["proprio"], batch["state_t"].float(), xyz, hand, task, len(tasks), scale_m, site, state)
+        f = features(batch["proprio"], batch["state_t"].float(), xyz, hand, task, len(tasks), scale_m, site, state, shape)
         with torch.no_grad():
             a = net(f)
         if prefix is not None and delay:
@@ -177,6 +188,8 @@ def main() -> None:
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--no-state", action="store_true",
                     help="zero the state history: the MLP sees only the reach, the hand and the task (what the expert gets directly)")
+    ap.add_argument("--hand-shape", action="store_true",
+                    help="also give the current fingertips in each wrist's frame (how open each hand is: the phase, not the pose)")
     ap.add_argument("--dropout", type=float, default=0.0)
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--feature-noise", type=float, default=0.0, help="Gaussian noise added to every input feature in training")
@@ -201,28 +214,29 @@ def main() -> None:
     tasks = args.tasks.split(",")
     model, tf, cfg, asm = load_policy(args.checkpoint)
     ap_cfg, h = cfg.act_point, cfg.inputs.chunk_horizon
-    in_dim = cfg.inputs.history_frames * 48 + 14 + 2 + len(tasks)
+    in_dim = cfg.inputs.history_frames * 48 + 14 + 2 + len(tasks) + (30 if args.hand_shape else 0)
     net = ChunkMLP(in_dim, h, 48, args.hidden, args.layers, args.dropout)
     if args.load:
         saved = torch.load(args.load, weights_only=True)
-        if saved["tasks"] != tasks or saved.get("state", True) != (not args.no_state):
-            raise SystemExit(f"--load {args.load} was trained on {saved['tasks']} (state history "
-                             f"{saved.get('state', True)}), not {tasks} ({not args.no_state})")
+        want = (tasks, not args.no_state, args.hand_shape)
+        got = (saved["tasks"], saved.get("state", True), saved.get("shape", False))
+        if got != want:
+            raise SystemExit(f"--load {args.load} was trained on (tasks, state history, hand shape) {got}, not {want}")
         net.load_state_dict(saved["weights"])
     else:
         data = build_dataset(args, tf, asm, cfg, tasks)
         f_all = features(data["proprio"], data["state_t"].float(), data["xyz"], data["hand"], data["task"],
-                         len(tasks), ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state)
+                         len(tasks), ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state, args.hand_shape)
         t0 = time.perf_counter()
         losses = train(net, data, f_all, args)
         print(f"trained {args.steps} steps in {(time.perf_counter() - t0) / 60:.1f} min, loss {np.mean(losses[-200:]):.4f}")
         if args.save:
-            torch.save({"tasks": tasks, "state": not args.no_state, "weights": net.state_dict()}, args.save)
+            torch.save({"tasks": tasks, "state": not args.no_state, "shape": args.hand_shape, "weights": net.state_dict()}, args.save)
     net.eval()
     del model
     runtime = PolicyRuntime(args.checkpoint, device="cpu", max_frame_age_s=1.0, prefix_mode="rtc", noise_scale=0.0)
     ev_ref: dict[str, Any] = {}
-    install(runtime, net, ev_ref, tasks, ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state)
+    install(runtime, net, ev_ref, tasks, ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state, args.hand_shape)
     ev = Evaluator(args.checkpoint, EvalConfig(tasks=tasks, trials=args.trials, seed0=args.seed0,
                                                image_size=(args.width, args.height)), runtime=runtime)
     ev_ref["ev"] = ev
