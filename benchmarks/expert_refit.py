@@ -73,7 +73,18 @@ def build_cache(model, tf, asm, episodes: Iterable[tuple[str, Any, int]], batch_
             if len(pending) == batch_size:
                 flush()
     flush()
+    out = concat_caches(parts)
+    out["task"] = torch.tensor(row_task, dtype=torch.int16)
+    print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {L} tokens, "
+          f"{sum(v.numel() * v.element_size() for v in out.values()) / 2**20:.0f} MiB")
+    return out, layers
+
+
+def concat_caches(parts: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Rows of several caches (or cache batches) as one, every prompt right-padded to the longest;
+    keys that not every part has are dropped."""
     L = max(p["key_mask"].shape[1] for p in parts)
+    common = [k for k in parts[0] if all(k in p for p in parts)]
 
     def padded(p: dict[str, torch.Tensor], k: str) -> torch.Tensor:  # prompts are right-padded per batch
         v, dim = p[k], {"keys": 3, "values": 3, "key_mask": 1}.get(k)
@@ -81,27 +92,56 @@ def build_cache(model, tf, asm, episodes: Iterable[tuple[str, Any, int]], batch_
             return v
         return torch.nn.functional.pad(v, (0, 0) * (v.ndim - 1 - dim) + (0, L - v.shape[dim]))
 
-    out = {k: torch.cat([padded(p, k) for p in parts]) for k in parts[0]}
-    out["task"] = torch.tensor(row_task, dtype=torch.int16)
-    print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {L} tokens, "
-          f"{sum(v.numel() * v.element_size() for v in out.values()) / 2**20:.0f} MiB")
-    return out, layers
+    return {k: torch.cat([padded(p, k) for p in parts]) for k in common}
+
+
+#: parameters a cache does not depend on (with ``--teacher``: the point and reach come from the labels)
+REFIT_ONLY = ("action_expert.", "reach_prior.", "locator.")
+
+
+def same_cached_inputs(checkpoint: str, cache_from: str) -> None:
+    """Refuse ``--cache-from`` unless its weights equal ``checkpoint``'s everywhere a cache reads them
+    (all but the expert, the reach prior and the locator)."""
+    from safetensors.torch import load_file
+
+    a = load_file(str(Path(checkpoint) / "model.safetensors"))
+    b = load_file(str(Path(cache_from) / "model.safetensors"))
+    shared = lambda w: {k for k in w if not k.startswith(REFIT_ONLY)}  # noqa: E731
+    if shared(a) != shared(b):
+        raise SystemExit(f"--cache-from {cache_from}: other backbone or pointer tensors than {checkpoint}")
+    diff = [k for k in sorted(shared(a)) if not torch.equal(a[k], b[k])]
+    if diff:
+        raise SystemExit(f"--cache-from {cache_from}: {len(diff)} tensors differ from {checkpoint} "
+                         f"(e.g. {diff[0]}): its cache is not this checkpoint's")
+
+
+def stamp(f: str | Path) -> list:
+    """(path, size, mtime) of a file: a file rewritten under the same name is not served an old cache."""
+    st = Path(f).stat()
+    return [str(Path(f).resolve()), st.st_size, st.st_mtime_ns]
 
 
 def cache_key(args: Any) -> dict[str, Any]:
-    """What a saved cache was built from: the weights and every shard file stamped (path, size,
-    mtime), so that a file rewritten under the same name is not served an old cache."""
+    """What a saved cache was built from: the weights (``--cache-from``'s where given) and every shard
+    file stamped; the DAgger segments unless they have a ``--dagger-cache`` of their own."""
     from demo_episodes import shard_files
 
-    def stamp(f: str | Path) -> list:
-        st = Path(f).stat()
-        return [str(Path(f).resolve()), st.st_size, st.st_mtime_ns]
-
-    return {"checkpoint": stamp(Path(args.checkpoint) / "model.safetensors"),
+    dagger = args.dagger_shards if not getattr(args, "dagger_cache", None) else None  # cached on their own
+    source = getattr(args, "cache_from", None) or args.checkpoint
+    return {"checkpoint": stamp(Path(source) / "model.safetensors"),
             "shards": [stamp(f) for f in shard_files(args.shards)], "tasks": args.tasks, "stride": args.stride,
-            "teacher": args.teacher, "dagger_shards": [stamp(f) for f in shard_files(args.dagger_shards)],
-            "dagger_stride": args.dagger_stride if args.dagger_shards else None,
+            "teacher": args.teacher, "dagger_shards": [stamp(f) for f in shard_files(dagger)],
+            "dagger_stride": args.dagger_stride if dagger else None,
             **({"mask_proprio": True} if getattr(args, "mask_proprio", False) else {})}  # older caches keep their key
+
+
+def dagger_cache_key(args: Any) -> dict[str, Any]:
+    """What ``--dagger-cache`` was built from: this checkpoint, the segments, their stride, ``--teacher``."""
+    from demo_episodes import shard_files
+
+    return {"checkpoint": stamp(Path(args.checkpoint) / "model.safetensors"), "tasks": args.tasks,
+            "dagger_shards": [stamp(f) for f in shard_files(args.dagger_shards)],
+            "dagger_stride": args.dagger_stride, "teacher": args.teacher}
 
 
 def load_or_build(path: str | None, key: dict[str, Any], build: Callable[[], tuple[dict, list[int]]]
@@ -227,6 +267,13 @@ def main() -> None:
     ap.add_argument("--cache", default=None,
                     help="a .pt file: reuse the cache saved there by a run with the same checkpoint, shards, tasks, "
                          "strides and --teacher (a mismatch is refused); else build it and save it there")
+    ap.add_argument("--cache-from", default=None,
+                    help="--cache was built from this checkpoint, whose backbone and pointer this one shares "
+                         "(checked tensor by tensor; the expert, the reach prior and the locator may differ)")
+    ap.add_argument("--dagger-cache", default=None,
+                    help="a .pt file: cache the --dagger-shards on their own there (or reuse it), joined to --cache's rows")
+    ap.add_argument("--dagger-weight", type=float, default=1.0,
+                    help="with --dagger-cache: draw a segment row this many times as often as a demonstration row")
     ap.add_argument("--task-weights", default="",
                     help="draw rows of these tasks this many times as often, e.g. 'pick_up_object=3,ball_in_bucket=3'")
     ap.add_argument("--mask-proprio", action="store_true",
@@ -247,19 +294,42 @@ def main() -> None:
     if fl.slow_prefix_p > 0 or fl.prefix_drift_p > 0:  # train-mode augmentations the cache cannot replay
         raise SystemExit(f"{args.checkpoint}: flow.slow_prefix_p={fl.slow_prefix_p} / prefix_drift_p={fl.prefix_drift_p}: "
                          "the refit trains with the model in eval mode and caches no action_hold; set them to 0")
+    if (args.dagger_cache or args.dagger_weight != 1.0) and not args.dagger_shards:
+        raise SystemExit("--dagger-cache and --dagger-weight need --dagger-shards")
+    if args.dagger_weight != 1.0 and not args.dagger_cache:
+        raise SystemExit("--dagger-weight needs --dagger-cache (it tells the segments' rows from the demonstrations')")
+    if args.dagger_weight <= 0:
+        raise SystemExit("--dagger-weight must be > 0")
+    if args.cache_from:
+        same_cached_inputs(args.checkpoint, args.cache_from)
     tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
     episodes = ((task, le, args.stride) for task, le in demo_episodes(args.shards, tasks, cams))
+    seg = None
     if args.dagger_shards:  # counted from the shard indexes first: an empty glob fails now, not after the build
         n_seg = sum(1 for _ in demo_episodes(args.dagger_shards, tasks, cams, index_only=True))
         if n_seg == 0:
             raise SystemExit(f"--dagger-shards {args.dagger_shards!r}: no episodes of {args.tasks} there")
         print(f"{n_seg} DAgger segments from {args.dagger_shards} at stride {args.dagger_stride}")
         seg = ((task, le, args.dagger_stride) for task, le in demo_episodes(args.dagger_shards, tasks, cams))
-        episodes = itertools.chain(episodes, seg)
+        if not args.dagger_cache:
+            episodes = itertools.chain(episodes, seg)
     cache, layers = load_or_build(args.cache, cache_key(args),
                                   lambda: build_cache(model, tf, asm, episodes, teacher=args.teacher, tasks=tasks))
+    is_segment = None
+    if args.dagger_cache:
+        segs, seg_layers = load_or_build(args.dagger_cache, dagger_cache_key(args),
+                                         lambda: build_cache(model, tf, asm, seg, teacher=args.teacher, tasks=tasks))
+        if seg_layers != layers:
+            raise SystemExit(f"--dagger-cache {args.dagger_cache} holds layers {seg_layers}, --cache {layers}")
+        n_demo = cache["actions"].shape[0]
+        cache = concat_caches([cache, segs])
+        is_segment = torch.arange(cache["actions"].shape[0]) >= n_demo
+        print(f"{n_demo} demonstration rows + {int(is_segment.sum())} DAgger segment rows")
     N = cache["actions"].shape[0]
     weights = row_weights(cache, tasks, args.task_weights)
+    if is_segment is not None and args.dagger_weight != 1.0:
+        weights = (torch.ones(N) if weights is None else weights) * torch.where(is_segment, args.dagger_weight, 1.0)
+        print(f"DAgger segments: {100 * float(weights[is_segment].sum() / weights.sum()):.1f} % of the draws")
     gen = torch.Generator().manual_seed(0)
     if args.reach_prior:
         model.enable_reach_prior()
@@ -295,6 +365,8 @@ def main() -> None:
                                                      "reach_prior": ({"steps": args.prior_steps, "lr": args.prior_lr}
                                                                      if args.reach_prior else None),
                                                      "dagger_shards": args.dagger_shards,
+                                                     "dagger_weight": args.dagger_weight,
+                                                     "cache_from": args.cache_from,
                                                      "dagger_stride": args.dagger_stride if args.dagger_shards else None}})
     print(f"wrote {out}")
 

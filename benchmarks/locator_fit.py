@@ -173,8 +173,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--cache", default="", help="save the samples here, or load them if the file exists")
     ap.add_argument("--extend", action="store_true",
-                    help="with an existing --cache: add the fresh scenes of --tasks, --scenes and --scene-seed0 to it "
-                         "(training samples only; the cache file is left as it was)")
+                    help="with an existing --cache: add the fresh scenes of --tasks, --scenes and --scene-seed0 to it, "
+                         "and every --stride-th frame of --shards (training samples only; the cache file is left as it was)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
@@ -225,7 +225,10 @@ def main() -> None:
                 fill(demo_frames(args.heldout_shards, "heldout"), "held-out demonstration frames", True)
             if args.shards:
                 fill(demo_frames(args.shards, "train"), "training demonstration frames", False)
-        fill(((f"train/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, scenes, 0)), "training scenes", False)
+        elif args.shards:  # e.g. a DAgger round's segments: the frames the policy's own attempts reach
+            fill(demo_frames(args.shards, "train"), "more training demonstration frames", False)
+        if len(scenes):
+            fill(((f"train/scene/{t}", s) for t, _, s in scene_samples(cfg, tasks, scenes, 0)), "training scenes", False)
         if args.extend:
             more = store.finish()
             data, tags = {k: torch.cat([data[k], more[k]]) for k in data}, np.concatenate([tags, np.asarray(store.tags)])
