@@ -45,7 +45,7 @@ def instructed_hand(text: str) -> int:
 
 
 def hand_shape(proprio: torch.Tensor) -> torch.Tensor:
-    """(B, 30) the current normalised fingertips of both hands, in each wrist's own frame: how open
+    """(B, 2 x 15) the current normalised fingertips of both hands, in each wrist's own frame: how open
     each hand is (the phase: reaching or holding), nothing of where the wrists are."""
     from shared.layout import HAND_SLICES
 
@@ -214,7 +214,8 @@ def main() -> None:
     tasks = args.tasks.split(",")
     model, tf, cfg, asm = load_policy(args.checkpoint)
     ap_cfg, h = cfg.act_point, cfg.inputs.chunk_horizon
-    in_dim = cfg.inputs.history_frames * 48 + 14 + 2 + len(tasks) + (30 if args.hand_shape else 0)
+    shape_dim = hand_shape(torch.zeros(1, 1, 48)).shape[1] if args.hand_shape else 0
+    in_dim = cfg.inputs.history_frames * 48 + 14 + 2 + len(tasks) + shape_dim
     net = ChunkMLP(in_dim, h, 48, args.hidden, args.layers, args.dropout)
     if args.load:
         saved = torch.load(args.load, weights_only=True)
