@@ -75,7 +75,7 @@ def build_cache(model, tf, asm, episodes: Iterable[tuple[str, Any, int]], batch_
     flush()
     out = concat_caches(parts)
     out["task"] = torch.tensor(row_task, dtype=torch.int16)
-    print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {L} tokens, "
+    print(f"cache: {len(out['actions'])} frames of {n_ep} episodes, prompt {out['key_mask'].shape[1]} tokens, "
           f"{sum(v.numel() * v.element_size() for v in out.values()) / 2**20:.0f} MiB")
     return out, layers
 
@@ -197,6 +197,8 @@ def fit_prior(model, cache: dict[str, torch.Tensor], steps: int, batch_size: int
     prior = model.reach_prior
     N = cache["actions"].shape[0]
     held = (torch.arange(N) // 256) % 10 == 0  # rows run episode by episode: blocks of ~4 episodes held out
+    if bool(held.all()):  # under 257 rows: hold out every tenth row instead
+        held = torch.arange(N) % 10 == 0
     tr, va = torch.nonzero(~held).flatten(), torch.nonzero(held).flatten()
     w = None if weights is None else weights[tr]
     opt = torch.optim.AdamW(prior.parameters(), lr=lr, weight_decay=1e-4)
