@@ -69,25 +69,6 @@ def trace_line(sim, chunk) -> str:
             f" | plan dz@8 {dw[7, 2]:+5.1f} dz@16 {dw[15, 2]:+5.1f} |d|@16 {np.linalg.norm(dw[15]):4.1f} cm")
 
 
-def install_true_xyz(model, ev) -> None:
-    """Every policy pass reaches for the simulator's true act point in the head camera's frame
-    (``reach_of``'s ``xyz``, what training teaches on), not the pixel back-projected at the depth
-    head's estimate: the reach with perfect perception."""
-    import torch
-
-    from services.evaluation.evaluate import true_point_camera
-
-    original = model.reach_of
-
-    def reach_of(uv, log_depth, batch, xyz=None, slope=None):
-        p = true_point_camera(ev.stack.sim)
-        if p is not None and xyz is None:
-            xyz = torch.tensor(p, dtype=torch.float32, device=uv.device).reshape(1, 3).expand(uv.shape[0], 3)
-        return original(uv, log_depth, batch, xyz, slope)
-
-    model.reach_of = reach_of
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True)
@@ -146,6 +127,8 @@ def main() -> None:
     if a.oracle_xyz:
         if not a.oracle_point:
             sys.exit("--oracle-xyz needs --oracle-point")
+        from perfect_perception_eval import install_true_xyz  # the locator's reach too, not only the pointer's
+
         install_true_xyz(driver.runtime.model, ev)
     if a.prior_only or a.flow_scale is not None:
         model = driver.runtime.model
