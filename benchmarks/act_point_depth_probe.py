@@ -34,6 +34,7 @@ def main() -> None:
     a = ap.parse_args()
 
     from demo_episodes import load_policy
+    from pointer_refit import scene_sample
 
     from services.evaluation.evaluate import true_point, true_point_camera
     from services.policy.model.reach import backproject
@@ -53,17 +54,12 @@ def main() -> None:
         rows = []
         for seed in range(a.seed0, a.seed0 + a.seeds):
             sim.reset(task, seed)
-            frames, state = sim.render(), sim.hand_state()
+            frames = sim.render()
             uv, xyz = true_point(sim), true_point_camera(sim)
             if uv is None:
                 continue
             depth = frames["head"].depth
-            sample = {"images": {c: np.stack([f.rgb] * k) for c, f in frames.items()},
-                      "intrinsics": {c: f.K for c, f in frames.items()}, "state_history": np.stack([state] * k),
-                      "T_cam_ref": frames["head"].T_c_w, "instruction": sim.instruction,
-                      "actions": np.repeat(state[None], h, 0), "action_mask": np.ones(h, bool), "delay": np.int64(0),
-                      "act_point": np.asarray(sim.act_point(), np.float64)}
-            batch = tf.collate([tf(sample)])
+            batch = tf.collate([tf(scene_sample(sim, frames, k, h, sim.instruction))])
             with torch.no_grad():
                 est, own_depth, out = model.located_point(batch)
                 true_uv = torch.tensor([uv], dtype=torch.float32)

@@ -54,19 +54,24 @@ def scene_samples(cfg: Any, tasks: list[str], seeds: Iterable[int], seed_rng: in
     for seed in seeds:
         for task in tasks:
             sim.reset(task, seed)
-            frames = sim.render()
-            state = sim.hand_state()
             instr = sim.task.instructions().all()
-            p = sim.act_point()
-            yield task, seed, {
-                "images": {c: np.stack([f.rgb] * k) for c, f in frames.items()},
-                "intrinsics": {c: f.K for c, f in frames.items()},
-                "state_history": np.stack([state] * k), "T_cam_ref": frames["head"].T_c_w,
-                "instruction": instr[int(rng.integers(len(instr)))],
-                # placeholders: the transform needs a chunk, the pointer's loss never reads it
-                "actions": np.repeat(state[None], h, 0), "action_mask": np.ones(h, bool), "delay": np.int64(0),
-                "act_point": np.full(3, np.nan) if p is None else np.asarray(p, np.float64),
-            }
+            yield task, seed, scene_sample(sim, sim.render(), k, h, instr[int(rng.integers(len(instr)))])
+
+
+def scene_sample(sim: Any, frames: dict[str, Any], k: int, h: int, instruction: str) -> dict[str, Any]:
+    """The training sample of the simulator's scene as it stands (robot still: every one of the ``k``
+    history frames is ``frames``), in the layout of :meth:`SampleAssembler.assemble`, labelled with
+    the simulator's act point (NaN when it has none)."""
+    state, p = sim.hand_state(), sim.act_point()
+    return {
+        "images": {c: np.stack([f.rgb] * k) for c, f in frames.items()},
+        "intrinsics": {c: f.K for c, f in frames.items()},
+        "state_history": np.stack([state] * k), "T_cam_ref": frames["head"].T_c_w,
+        "instruction": instruction,
+        # placeholders: the transform needs a chunk, the pointer's loss never reads it
+        "actions": np.repeat(state[None], h, 0), "action_mask": np.ones(h, bool), "delay": np.int64(0),
+        "act_point": np.full(3, np.nan) if p is None else np.asarray(p, np.float64),
+    }
 
 
 def pointer_3d(model: Any, kv: Any, batch: dict[str, torch.Tensor]
