@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from services.policy.model import InputError, LoadedCheckpoint, load_checkpoint
-from services.policy.model.preprocess import resize_image, scale_intrinsics
+from services.policy.model.preprocess import resize_depth, resize_image, scale_intrinsics
 from services.policy.model.flow import soft_mask_weights
 from services.policy.protocol import MAX_BENCHMARK_CHUNKS, PREFIX_MODES, InferenceRequest, RequestError
 from shared.layout import STATE_DIM, WRIST_POS_DIMS, state_vector, to_absolute, to_relative
@@ -234,6 +234,10 @@ class PolicyRuntime:
         self.clock = clock
         window = (i.history_frames - 1) / i.history_fps
         self.frames = {c: FrameHistory(window, frame_store_period_s) for c in self.cameras}
+        #: the newest head depth image (clock time, (H, W) float32 m at the model's resolution), read by
+        #: a locator with a depth input (act_point.locator_depth); other checkpoints ignore depth frames
+        self.wants_depth = bool(self.config.act_point.locator and self.config.act_point.locator_depth)
+        self._depth: tuple[float, np.ndarray] | None = None
         self.history_offsets = [(i.history_frames - 1 - j) / i.history_fps for j in range(i.history_frames)]
         self.state_stride = int(round(i.source_fps / i.history_fps))
         self.states = StateHistory(keep_steps=self.state_stride * i.history_frames + 8)
@@ -295,6 +299,29 @@ class PolicyRuntime:
         self.counts["frames"] += 1
         return True
 
+    def observe_depth(self, camera: str, depth: np.ndarray, *, t: float | None = None, encoding: str = "depth32f") -> bool:
+        """Store the head camera's newest depth image (``depth32f`` metres or ``depth16mm`` millimetres);
+        False (counted) if this checkpoint reads no depth or the image cannot be read. Cheap: one resize."""
+        if not self.wants_depth or camera != "head":
+            self.counts["depth_ignored"] += 1
+            return False
+        d = np.asarray(depth)
+        if encoding == "depth16mm" and d.dtype == np.uint16:
+            d = d.astype(np.float32) / 1000.0
+        elif encoding != "depth32f" or d.dtype != np.float32:
+            self.rejects["bad_depth"] += 1
+            return False
+        i = self.config.inputs
+        try:
+            small = resize_depth(d, i.image_height, i.image_width)
+        except InputError:
+            self.rejects["bad_depth"] += 1
+            return False
+        with self._lock:  # resize_depth returns a new array: the caller's buffer is not kept
+            self._depth = (self.clock() if t is None else float(t), small)
+        self.counts["depth_frames"] += 1
+        return True
+
     def set_instruction(self, text: str) -> None:
         """Validate and set the instruction; a bad one is refused *and clears* the current one, so
         the robot never keeps acting on a task the user tried to replace."""
@@ -320,6 +347,7 @@ class PolicyRuntime:
             self.instruction = None
             self._plan = None
             self._track = None
+            self._depth = None
 
     def check_request(self, req: InferenceRequest) -> None:
         """The cheap checks a server runs in its callback before queueing a request."""
@@ -362,6 +390,12 @@ class PolicyRuntime:
                 intr[cam] = picked[-1].K
                 if cam == self.required_camera:
                     stamp = picked[-1].stamp_ns
+            depth = None
+            if self.wants_depth:
+                if self._depth is not None and now - self._depth[0] <= self.max_frame_age_s:
+                    depth = {"head": self._depth[1]}
+                else:  # the locator then sees nothing sensed: it still answers, from colour alone
+                    self.counts["depth_missing"] += 1
         if instruction is None:
             raise self.reject("no_instruction", "no valid instruction")
         sample = {
@@ -371,6 +405,8 @@ class PolicyRuntime:
             "T_cam_ref": np.eye(4),  # requests carry camera-frame states
             "instruction": instruction,
         }
+        if depth is not None:
+            sample["depth"] = depth
         return sample, valid, stamp
 
     def infer(self, req: InferenceRequest) -> ActionChunk:

@@ -90,6 +90,8 @@ class PolicyService(Service):
         self.chunk_pub = self.node.publisher(t.action_chunk, ActionChunk)
         for cam in self.runtime.cameras:
             self.node.subscribe_frames(t.camera_rgb(cam), self._make_frame_cb(cam))
+        if self.runtime.wants_depth:  # a locator with a depth input reads the head camera's depth frames
+            self.node.subscribe_frames(t.camera_depth("head"), self._on_depth)
         self.node.subscribe_text(t.instruction, self._on_instruction)
 
     def _make_frame_cb(self, camera: str):
@@ -102,6 +104,10 @@ class PolicyService(Service):
                 self.node.rejects.reject(key, "bad_frame", f" ({meta.encoding} {arr.shape})")
 
         return on_frame
+
+    def _on_depth(self, arr: np.ndarray, meta: CameraFrameMeta, key: str) -> None:
+        if not self.runtime.observe_depth("head", arr, encoding=meta.encoding):
+            self.node.rejects.reject(key, "bad_depth", f" ({meta.encoding} {arr.shape})")
 
     def _on_instruction(self, text: str) -> None:
         try:

@@ -101,6 +101,8 @@ class RuntimePolicy(_Delayed):
         self._now = t
         for cam, f in frames.items():
             self.runtime.observe_frame(cam, f.rgb, f.K, t=t, stamp_ns=int(t * 1e9))
+            if cam == "head" and getattr(f, "depth", None) is not None and getattr(self.runtime, "wants_depth", False):
+                self.runtime.observe_depth(cam, f.depth, t=t)
 
     def request(self, req: ChunkRequest, state: np.ndarray, t: float) -> None:
         from services.policy.protocol import InferenceRequest, RequestError

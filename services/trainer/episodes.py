@@ -333,6 +333,9 @@ class SampleAssembler:
         }
         if le.act_point is not None:
             s["act_point"] = le.act_point[t]
+        ap = self.cfg.act_point
+        if ap.locator and ap.locator_depth and le.ep.depth is not None and len(le.ep.depth) == T:
+            s["depth"] = {HEAD: le.ep.depth[t]}  # the head camera's at frame t: a depth locator's input
         if self.with_future:
             s["future_images"], s["camera_motion"] = {}, {}
         h, w = self.hw

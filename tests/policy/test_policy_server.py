@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import threading
@@ -10,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from policy_helpers import NEUTRAL_STATE, randomize_zero_init
+from policy_helpers import NEUTRAL_STATE, act_point_config, randomize_zero_init
 from services.policy.client import PolicyClient, PolicyRefused, chunk_to_absolute, committed_prefix
 from services.policy.model import build_model, default_transform, get_config, save_checkpoint
 from shared.schemas import CameraFrameMeta
@@ -29,8 +30,8 @@ def ckpt_dir(tmp_path_factory):
     return save_checkpoint(tmp_path_factory.mktemp("srv") / "tiny", model, default_transform(cfg), include_world_model=False)
 
 
-@pytest.fixture()
-def server(bus_cfg, node, ckpt_dir):
+@contextlib.contextmanager
+def _serve(bus_cfg, node, checkpoint):
     """PolicyService through the standard service runner, in a thread of this process."""
     from services.policy.server import PolicyService
     from shared.service import run_service
@@ -45,22 +46,33 @@ def server(bus_cfg, node, ckpt_dir):
     factory.name = "policy"
     th = threading.Thread(
         target=run_service, args=(factory, bus_cfg), daemon=True,
-        kwargs=dict(stop=stop, install_signals=False, checkpoint=str(ckpt_dir), device="cpu",
+        kwargs=dict(stop=stop, install_signals=False, checkpoint=str(checkpoint), device="cpu",
                     num_steps=3, max_frame_age_s=0.4),
     )
     th.start()
     assert node.wait_for(["policy"], timeout=60) == []
-    yield holder["svc"]
-    stop.set()
-    th.join(30)
+    try:
+        yield holder["svc"]
+    finally:
+        stop.set()
+        th.join(30)
     assert not th.is_alive()
 
 
-class Streamer:
-    """Publishes head and chest RGB frames at 20 Hz in a thread, like the simulator."""
+@pytest.fixture()
+def server(bus_cfg, node, ckpt_dir):
+    with _serve(bus_cfg, node, ckpt_dir) as svc:
+        yield svc
 
-    def __init__(self, node, cams=("head", "chest")) -> None:
+
+class Streamer:
+    """Publishes head and chest RGB frames (and with ``depth_mm``, head depth frames of that many
+    millimetres everywhere) at 20 Hz in a thread, like the simulator."""
+
+    def __init__(self, node, cams=("head", "chest"), depth_mm: int | None = None) -> None:
         self.pubs = {c: node.frame_publisher(node.topics.camera_rgb(c)) for c in cams}
+        self.depth_mm = depth_mm
+        self.depth_pub = node.frame_publisher(node.topics.camera_depth("head")) if depth_mm is not None else None
         self.stop = threading.Event()
         self.th = threading.Thread(target=self._run, daemon=True)
 
@@ -72,6 +84,9 @@ class Streamer:
             for cam, pub in self.pubs.items():
                 img = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
                 pub.put(img, CameraFrameMeta(seq=seq, camera=cam, width=320, height=240, encoding="rgb8", K=K))
+            if self.depth_pub is not None:
+                self.depth_pub.put(np.full((240, 320), self.depth_mm, np.uint16),
+                                   CameraFrameMeta(seq=seq, camera="head", width=320, height=240, encoding="depth16mm", K=K))
 
     def __enter__(self):
         self.th.start()
@@ -116,6 +131,32 @@ def test_chunks_over_the_bus_with_the_rtc_prefix(server, node):
     d = st["details"]
     assert d["published"] == 2 and d["max_delay"] == 5 and d["device"] == "cpu"
     assert set(d["last_timing_ms"]) == {"preprocess_ms", "backbone_ms", "denoise_ms", "total_ms"}
+
+
+def test_a_depth_locator_checkpoint_reads_the_head_depth_frames_from_the_bus(bus_cfg, node, tmp_path):
+    """act_point.locator_depth: the server subscribes to sim/camera/head/depth and the chunks read it."""
+    cfg = act_point_config(teacher_p=0.0, reach=True)
+    model = build_model(cfg, seed=0)
+    randomize_zero_init(model)
+    model.enable_locator(depth=True)
+    ck = save_checkpoint(tmp_path / "depth", model, default_transform(model.config), include_world_model=False)
+    with _serve(bus_cfg, node, ck) as svc, Streamer(node):
+        client = PolicyClient(node, timeout=5.0)
+        client.set_instruction("pick up the cup")
+        assert _wait(lambda: client.status()["details"]["instruction"] == "pick up the cup")
+        client.request(step=0, state=NEUTRAL_STATE)
+        assert client.wait_chunk(start_step=0, timeout=30) is not None, "no depth yet: still served"
+        assert svc.runtime.counts["depth_missing"] == 1
+        with Streamer(node, cams=(), depth_mm=850):
+            assert _wait(lambda: svc.runtime.counts["depth_frames"] > 0)
+            client.request(step=8, state=NEUTRAL_STATE)
+            assert client.wait_chunk(start_step=8, timeout=30) is not None
+        assert svc.runtime.counts["depth_missing"] == 1, "the second chunk read the depth frames"
+        assert abs(float(svc.runtime._depth[1].mean()) - 0.85) < 1e-6, "millimetres read as metres"
+        pub = node.frame_publisher(node.topics.camera_depth("head"))
+        meta = dict(camera="head", width=320, height=240, K=K)
+        pub.put(np.full((240, 320, 3), 1, np.uint8), CameraFrameMeta(seq=2, encoding="rgb8", **meta))
+        assert _wait(lambda: svc.runtime.rejects["bad_depth"] == 1), "an RGB frame on the depth topic is refused"
 
 
 def test_refusals_are_answered_and_counted(server, node):

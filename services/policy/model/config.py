@@ -347,6 +347,11 @@ class ActPointConfig:
     #: served with a locator: the point follows the previous chunk's (a Gaussian of this many pixels
     #: on the cell scores, ``PointLocator.point``); 0 chooses afresh on every frame
     locator_track_px: float = 0.0
+    #: with ``locator``: it also reads the head camera's metric depth image (sample key ``depth``,
+    #: the transform's ``head_depth``) as two more input channels. Why: from colour alone its depth at
+    #: the true pixel is 1-1.8 cm off on new layouts, and the true 3-D point moved 2 cm toward the
+    #: camera picks 4 of 20 where the point itself picks 10 (session 43)
+    locator_depth: bool = False
 
 
 @dataclass
@@ -419,6 +424,8 @@ class EgoSteerConfig:
             raise ValueError("act_point.locator gives the reach its point and depth: set act_point.reach")
         if ap.locator and (len(ap.locator_channels) < 3 or any(c < 8 or c % 8 for c in ap.locator_channels)):
             raise ValueError("act_point.locator_channels: at least 3 blocks, each a positive multiple of 8")
+        if ap.locator_depth and not ap.locator:
+            raise ValueError("act_point.locator_depth is the locator's depth input: set act_point.locator")
         if ap.locator_track_px < 0:
             raise ValueError("act_point.locator_track_px must be >= 0 (0: no track)")
         if ap.locator and (i.image_height % 4 or i.image_width % 4 or ap.locator_loss_weight < 0):

@@ -9,6 +9,13 @@ cheap. The locator reads the current head frame at full input resolution and the
 token embeddings (FiLM in every block: which object, which colour), and gives, per 4-px cell, a score,
 a sub-cell offset and the log depth there. The backbone and its pointer are untouched: the locator's
 point and depth replace theirs where the expert and the reach prior read them.
+
+With ``depth_input`` the locator also reads the head camera's metric depth image (the D455 the paper's
+robot carries; the simulator renders it) as two more input channels, log depth and where anything was
+sensed; its depth output is regressed as before. Why: the depth from colour alone is 1-1.8 cm off on
+new layouts (median at the true pixel), and 2 cm toward the camera costs the pick more than half its
+grasps (session 43). Adding the sensed depth to a learned offset instead was worse (the offset must
+undo the hand or the arm in front of the object, a quarter of the pick's first frames): 2.8 cm.
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ from torch.nn import functional as F
 
 #: image pixels per locator cell (two stride-2 convolutions)
 LOCATOR_STRIDE = 4
+#: the log depth (m) the depth channel is centred on (and reads where nothing is sensed)
+REFERENCE_LOG_DEPTH = -0.2231  # log(0.8 m): the table seen from the head camera
 
 
 @dataclass
@@ -54,11 +63,24 @@ def coord_channels(b: int, h: int, w: int, device: torch.device, dtype: torch.dt
     return torch.stack(torch.meshgrid(u, v, indexing="xy"), 0)[None].expand(b, -1, -1, -1)
 
 
+def sensed_log_depth(depth: torch.Tensor, image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """((B, 1, H, W) log depth, REFERENCE_LOG_DEPTH where unsensed; (B, 1, H, W) 1 where sensed) of a
+    metric depth image; readings outside (0.05, 20) m or non-finite count as unsensed."""
+    d = depth.float()
+    if d.ndim == 3:
+        d = d[:, None]
+    if d.ndim != 4 or d.shape[1] != 1 or tuple(d.shape[-2:]) != tuple(image_hw):
+        raise ValueError(f"locator depth {tuple(depth.shape)} is not (B, 1, {image_hw[0]}, {image_hw[1]})")
+    sensed = torch.isfinite(d) & (d > 0.05) & (d < 20.0)
+    log_d = torch.where(sensed, d.clamp(0.05, 20.0).log(), torch.full_like(d, REFERENCE_LOG_DEPTH))
+    return log_d, sensed.float()
+
+
 class PointLocator(nn.Module):
     """(B, 3, H, W) uint8 head frame + (B, D) instruction bag -> :class:`LocatorOutput` on the (H/4, W/4) grid."""
 
     def __init__(self, text_dim: int, image_hw: tuple[int, int], channels: tuple[int, ...] = (32, 48, 64, 64),
-                 text_features: int = 64) -> None:
+                 text_features: int = 64, depth_input: bool = False) -> None:
         super().__init__()
         h, w = image_hw
         if h % LOCATOR_STRIDE or w % LOCATOR_STRIDE:
@@ -67,20 +89,32 @@ class PointLocator(nn.Module):
             raise ValueError("locator channels: at least 3 blocks, each a multiple of 8 (GroupNorm of 8)")
         self.image_hw = (h, w)
         self.grid = (h // LOCATOR_STRIDE, w // LOCATOR_STRIDE)
+        self.depth_input = bool(depth_input)
         self.text = nn.Sequential(nn.Linear(text_dim, text_features), nn.LayerNorm(text_features), nn.SiLU())
-        blocks = [FiLMConv(5, channels[0], text_features, stride=2), FiLMConv(channels[0], channels[1], text_features, stride=2)]
+        cin = 5 + 2 * self.depth_input  # RGB + (u, v) [+ log depth, sensed mask]
+        blocks = [FiLMConv(cin, channels[0], text_features, stride=2), FiLMConv(channels[0], channels[1], text_features, stride=2)]
         for i in range(2, len(channels)):  # growing dilation: the context a colour and an object need (~55 px)
             blocks.append(FiLMConv(channels[i - 1], channels[i], text_features, dilation=2 ** (i - 1)))
         self.blocks = nn.ModuleList(blocks)
         self.head = nn.Conv2d(channels[-1] + 2, 4, 1)  # score, offset u, offset v, log depth
 
-    def forward(self, image: torch.Tensor, instruction: torch.Tensor) -> LocatorOutput:
+    def forward(self, image: torch.Tensor, instruction: torch.Tensor, depth: torch.Tensor | None = None) -> LocatorOutput:
+        """``depth`` (B, 1, H, W) or (B, H, W) metres along +z, 0 where nothing is sensed: required
+        with ``depth_input`` (all zeros: no sensor), refused without."""
         dtype = self.head.weight.dtype
         x = image.to(dtype) / 255.0 if image.dtype == torch.uint8 else image.to(dtype)
         if tuple(x.shape[-2:]) != self.image_hw:
             raise ValueError(f"locator image {tuple(x.shape[-2:])} is not the configured {self.image_hw}")
         b = x.shape[0]
-        x = torch.cat([x - 0.5, coord_channels(b, *self.image_hw, x.device, dtype)], 1)
+        parts = [x - 0.5, coord_channels(b, *self.image_hw, x.device, dtype)]
+        if self.depth_input:
+            if depth is None:
+                raise ValueError("this locator reads the head camera's depth (depth_input): pass depth")
+            log_d, sensed = sensed_log_depth(depth.to(x.device), self.image_hw)
+            parts += [(log_d - REFERENCE_LOG_DEPTH).to(dtype), sensed.to(dtype)]
+        elif depth is not None:
+            raise ValueError("this locator was built without depth_input: it cannot read a depth image")
+        x = torch.cat(parts, 1)
         t = self.text(instruction.to(dtype))
         for blk in self.blocks:
             x = blk(x, t)

@@ -102,15 +102,22 @@ class EgoSteerPolicy(nn.Module):
 
     def _new_locator(self) -> PointLocator:
         ap, i = self.config.act_point, self.config.inputs
-        return PointLocator(self.config.backbone.hidden_size, (i.image_height, i.image_width), tuple(ap.locator_channels))
+        return PointLocator(self.config.backbone.hidden_size, (i.image_height, i.image_width), tuple(ap.locator_channels),
+                            depth_input=ap.locator_depth)
 
-    def enable_locator(self) -> PointLocator:
+    def enable_locator(self, depth: bool = False, fresh: bool = False) -> PointLocator:
         """Give a loaded checkpoint a point locator (untrained: fit it before serving); the config
-        records it, so a saved checkpoint rebuilds it, and the transform then writes ``head_image``."""
+        records it, so a saved checkpoint rebuilds it, and the transform then writes ``head_image``
+        (and ``head_depth`` with ``depth``: a locator that reads the head camera's depth).
+        ``fresh``: replace a locator the checkpoint has with a new one (e.g. one with a depth input)."""
         if not self.config.act_point.reach:
             raise ValueError("act_point.locator gives the reach its point and depth: this checkpoint has no act_point.reach")
-        if self.locator is None:
+        if self.locator is not None and not fresh and bool(depth) != self.locator.depth_input:
+            raise ValueError(f"this checkpoint's locator has depth_input={self.locator.depth_input}: "
+                             f"pass fresh=True to replace it with one with depth_input={bool(depth)}")
+        if self.locator is None or fresh:
             self.config.act_point.locator = True
+            self.config.act_point.locator_depth = bool(depth)
             self.config.validate()
             w = self.action_expert.action_in.weight
             self.locator = self._new_locator().to(w.device).train(self.training)
@@ -123,8 +130,13 @@ class EgoSteerPolicy(nn.Module):
             raise ValueError("this checkpoint has no point locator (act_point.locator is false)")
         if "head_image" not in batch:
             raise KeyError("act_point.locator reads 'head_image' (the transform writes it when act_point.locator is set)")
+        depth = None
+        if self.locator.depth_input:
+            if "head_depth" not in batch:
+                raise KeyError("act_point.locator_depth reads 'head_depth' (the transform writes it when it is set)")
+            depth = batch["head_depth"].to(self.device)
         text = self.instruction_features(batch) if instruction is None else instruction
-        return self.locator(batch["head_image"].to(self.device), text)
+        return self.locator(batch["head_image"].to(self.device), text, depth)
 
     def located_point(self, batch: dict[str, torch.Tensor], uv: torch.Tensor | None = None,
                       instruction: torch.Tensor | None = None, hint: torch.Tensor | None = None

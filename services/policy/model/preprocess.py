@@ -32,7 +32,10 @@ training sample carries the three keys, and every sample ``head_k``, the head ca
 intrinsics (zeros without a head camera; :mod:`services.policy.model.reach`); with
 ``act_point.reach_fraction`` also ``action_pos_scale`` (6,), normalised action units per metre of
 the wrist positions; with ``act_point.locator`` also ``head_image`` (3, H, W) uint8, the current head
-frame at the config's resolution (zeros without a head camera; :mod:`services.policy.model.locator`).
+frame at the config's resolution (zeros without a head camera; :mod:`services.policy.model.locator`);
+with ``act_point.locator_depth`` also ``head_depth`` (1, H, W) float32, the head camera's metric depth
+at time t (optional sample key ``depth`` {cam: (H, W)} metres along +z, any resolution; zeros, i.e.
+nothing sensed, where it is absent).
 """
 
 from __future__ import annotations
@@ -205,6 +208,20 @@ def _color_jitter(frames: NDArray, amp: float, rng: np.random.Generator) -> NDAr
     gray = x.mean(axis=-1, keepdims=True)
     x = (x - gray) * s + gray
     return np.clip(x, 0.0, 1.0)
+
+
+def resize_depth(depth: Any, height: int, width: int) -> NDArray:
+    """(height, width) float32 metric depth from an (H, W) depth image (nearest neighbour: a depth
+    edge is not averaged into a point in mid-air); non-finite readings become 0 (nothing sensed)."""
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim == 3 and d.shape[-1] == 1:
+        d = d[..., 0]
+    if d.ndim != 2 or min(d.shape) < 2:
+        raise InputError(f"depth: expected an (H, W) image, got {d.shape}")
+    d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+    if d.shape != (height, width):
+        d = cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST)
+    return d
 
 
 def _resize(img: NDArray, h: int, w: int) -> NDArray:
@@ -404,6 +421,12 @@ class EgoSteerTransform:
             if present[list(i.cameras).index("head")]:
                 head = _resize(np.asarray(images["head"])[-1], i.image_height, i.image_width).transpose(2, 0, 1)
             out["head_image"] = np.ascontiguousarray(head)
+            if self.config.act_point.locator_depth:
+                depth = np.zeros((1, i.image_height, i.image_width), np.float32)
+                sensed = (sample.get("depth") or {}).get("head")
+                if sensed is not None and present[list(i.cameras).index("head")]:
+                    depth[0] = resize_depth(sensed, i.image_height, i.image_width)
+                out["head_depth"] = depth
         if has_targets:
             out.update(self._training_targets(sample, T, state_t))
             uv, ok, xyz = np.zeros(2, np.float32), False, np.zeros(3, np.float32)
