@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 #: what a cached sample keeps: the locator's input and its labels
-KEYS = ("head_image", "instruction", "point_uv", "point_valid", "point_xyz", "head_k")
+KEYS = ("head_image", "head_depth", "instruction", "point_uv", "point_valid", "point_xyz", "head_k")
 
 
 class LocatorData:
@@ -45,6 +45,8 @@ class LocatorData:
         batch = self.tf.collate([self.tf(s) for s in samples])
         with torch.no_grad():
             part = {k: batch[k] for k in KEYS if k in batch}
+            if "head_depth" in part:  # float16: 24 KiB a sample at 128x96, mm-level at table distances
+                part["head_depth"] = part["head_depth"].half()
             part["instruction"] = self.model.instruction_features(batch).half()
             n = len(samples)
             part["pointer_uv"], part["pointer_xyz"] = torch.full((n, 2), float("nan")), torch.full((n, 3), float("nan"))
@@ -76,7 +78,8 @@ def locate(model: Any, data: dict[str, torch.Tensor], idx: torch.Tensor, gen: to
     """(locator output, (B, 3, H, W) float input) of rows ``idx``; augmented when ``gen`` is given."""
     img = data["head_image"][idx]
     x = augment(img, gen) if gen is not None else img.float() / 255.0
-    return model.locator(x, data["instruction"][idx].float()), x
+    depth = data["head_depth"][idx].float() if model.locator.depth_input else None
+    return model.locator(x, data["instruction"][idx].float(), depth), x
 
 
 def score(model: Any, data: dict[str, torch.Tensor], rows: np.ndarray, w: int, h: int) -> dict[str, np.ndarray]:
@@ -175,15 +178,19 @@ def main() -> None:
     ap.add_argument("--extend", action="store_true",
                     help="with an existing --cache: add the fresh scenes of --tasks, --scenes and --scene-seed0 to it, "
                          "and every --stride-th frame of --shards (training samples only; the cache file is left as it was)")
+    ap.add_argument("--depth", action="store_true",
+                    help="a fresh locator that also reads the head camera's depth image (act_point.locator_depth), "
+                         "in place of the checkpoint's own; its cache holds the depth too")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.manual_seed(0)
     model, tf, cfg, asm = load_policy(args.checkpoint)
     if not cfg.act_point.reach:
         raise SystemExit(f"{args.checkpoint} has no act_point.reach: the locator gives the reach its point")
-    had = model.locator is not None
-    model.enable_locator()
+    had = model.locator is not None and not args.depth
+    model.enable_locator(depth=args.depth, fresh=args.depth)
     tf.config.act_point.locator = True  # the transform now writes head_image (the same config when loaded)
+    tf.config.act_point.locator_depth = args.depth  # and head_depth
     tasks, cams = args.tasks.split(","), tuple(cfg.inputs.cameras)
     w, h = cfg.inputs.image_width, cfg.inputs.image_height
     t0 = time.perf_counter()
@@ -192,6 +199,8 @@ def main() -> None:
         saved = torch.load(args.cache)
         data, tags = saved["data"], np.asarray(saved["tags"])
         print(f"loaded {len(tags)} samples from {args.cache}")
+        if args.depth and "head_depth" not in data:
+            raise SystemExit(f"{args.cache} holds no depth images (built without --depth): give --depth a new --cache")
     if args.extend and not (args.cache and Path(args.cache).exists()):
         raise SystemExit("--extend adds to an existing --cache")
     if args.extend or not (args.cache and Path(args.cache).exists()):
@@ -239,6 +248,10 @@ def main() -> None:
     train = np.flatnonzero(np.char.startswith(tags, "train/"))
     size = sum(v.numel() * v.element_size() for v in data.values())
     print(f"samples: {len(tags)} ({len(train)} for training), {size / 2**20:.0f} MiB, {time.perf_counter() - t0:.0f} s")
+    if args.depth:  # a sample without a depth image (a shard recorded without it) is read as nothing sensed
+        sensed = (data["head_depth"].flatten(1) > 0).any(1).numpy()
+        print(f"depth sensed in {100 * sensed[train].mean():.1f} % of training samples, "
+              f"{100 * sensed.mean():.1f} % of all")
     if args.steps > 0 and not len(train):
         raise SystemExit("nothing to train on: give --scenes or --shards")
     n_par = sum(p.numel() for p in model.locator.parameters())
@@ -254,6 +267,7 @@ def main() -> None:
     out = save_checkpoint(Path(args.out), model, tf, include_world_model=False, overwrite=True,
                           metadata={"locator_fit": {"from": args.checkpoint, "shards": args.shards, "stride": args.stride,
                                                     "scenes_per_task": args.scenes, "scene_seed0": args.scene_seed0,
+                                                    "depth": args.depth,
                                                     "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
                                                     "samples": int(len(train)), "train_minutes": minutes, "heldout": rows}})
     print(f"wrote {out}")

@@ -49,7 +49,8 @@ def scene_samples(cfg: Any, tasks: list[str], seeds: Iterable[int], seed_rng: in
 
     i = cfg.inputs
     k, h = i.history_frames, i.chunk_horizon
-    sim = Simulator(image_size=(i.image_width, i.image_height), cameras=tuple(i.cameras), depth=False)
+    sim = Simulator(image_size=(i.image_width, i.image_height), cameras=tuple(i.cameras),
+                    depth=bool(cfg.act_point.locator and cfg.act_point.locator_depth))
     rng = np.random.default_rng(seed_rng)
     for seed in seeds:
         for task in tasks:
@@ -71,6 +72,7 @@ def scene_sample(sim: Any, frames: dict[str, Any], k: int, h: int, instruction: 
         # placeholders: the transform needs a chunk, the pointer's loss never reads it
         "actions": np.repeat(state[None], h, 0), "action_mask": np.ones(h, bool), "delay": np.int64(0),
         "act_point": np.full(3, np.nan) if p is None else np.asarray(p, np.float64),
+        **({"depth": {"head": frames["head"].depth}} if getattr(frames.get("head"), "depth", None) is not None else {}),
     }
 
 

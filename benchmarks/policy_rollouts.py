@@ -56,7 +56,8 @@ def main() -> None:
     try:
         for task in tasks:
             for seed in range(a.seed0, a.seed0 + a.episodes):
-                rec = EpisodeRecorder(cameras=tuple(runtime.cameras), depth=False, keep_failures=True,
+                # depth only for a locator that reads it (act_point.locator_depth): 24 KiB a frame at 128x96
+                rec = EpisodeRecorder(cameras=tuple(runtime.cameras), depth=runtime.wants_depth, keep_failures=True,
                                       attempt_label="policy_rollout")
                 driver.reset(seed=seed)
                 res = stack.run_episode(task, seed, driver="policy", recorder=rec)
