@@ -164,9 +164,24 @@ def load_or_build(path: str | None, key: dict[str, Any], build: Callable[[], tup
     return cache, layers
 
 
+def noisy_reach(feats: torch.Tensor, scale_m: float, sigma_m: float, p: float, gen: torch.Generator) -> torch.Tensor:
+    """(B, 14) reach features (:func:`~services.policy.model.reach.reach_features`) of a point ``sigma_m``
+    off (isotropic Gaussian, per row and hand) on a share ``p`` of the rows; rows without a head camera
+    (all zero) stay zero. Why: the reach is taught on the labelled point, served on an estimate 1-2 cm
+    off, and 2 cm toward the camera halves the picks (session 43)."""
+    if sigma_m <= 0 or p <= 0:
+        return feats
+    r = feats.view(-1, 2, 7)[..., 0:3] * scale_m
+    hit = (torch.rand(feats.shape[0], 1, 1, generator=gen) < p) & (feats.abs().sum(1) > 0)[:, None, None]
+    r = r + hit * sigma_m * torch.randn(r.shape, generator=gen)
+    n = r.norm(dim=-1, keepdim=True)
+    return torch.cat([r / scale_m, n / scale_m, r / n.clamp_min(1e-3)], dim=-1).flatten(1).to(feats.dtype)
+
+
 def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: torch.Tensor,
-                gen: torch.Generator) -> torch.Tensor:
-    """The trainer's L_CFM (:meth:`EgoSteerPolicy.expert_cfm_loss`) on cached rows, RTC delay drawn."""
+                gen: torch.Generator, reach_noise: tuple[float, float] = (0.0, 0.0)) -> torch.Tensor:
+    """The trainer's L_CFM (:meth:`EgoSteerPolicy.expert_cfm_loss`) on cached rows, RTC delay drawn;
+    ``reach_noise`` (sigma m, share of rows): the reach the expert and the prior read is :func:`noisy_reach`."""
     from services.policy.model.backbone import BackboneOutput
     from services.policy.model.flow import sample_delay
 
@@ -177,16 +192,19 @@ def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: t
                         next_position=cache["next_position"][idx])
     get = lambda k: cache[k][idx] if k in cache else None  # noqa: E731
     delay = sample_delay(len(idx), model.config.flow.train_max_delay, generator=gen)
+    reach = get("reach")
+    if reach is not None:
+        reach = noisy_reach(reach, model.config.act_point.reach_scale_m, *reach_noise, gen)
     prior = None
     if model.reach_prior is not None:
         with torch.no_grad():
-            prior = model.prior_of(cache["reach"][idx], cache["instruction"][idx].float())
-    return model.expert_cfm_loss(kv, cache["actions"][idx], delay, get("point"), get("reach"), get("pos_scale"),
+            prior = model.prior_of(reach, cache["instruction"][idx].float())
+    return model.expert_cfm_loss(kv, cache["actions"][idx], delay, get("point"), reach, get("pos_scale"),
                                  cache["action_mask"][idx], generator=gen, prior=prior)
 
 
 def fit_prior(model, cache: dict[str, torch.Tensor], steps: int, batch_size: int, lr: float,
-              weights: torch.Tensor | None, gen: torch.Generator) -> None:
+              weights: torch.Tensor | None, gen: torch.Generator, reach_noise: tuple[float, float] = (0.0, 0.0)) -> None:
     """Train the reach prior alone on the cached reach, instruction and chunk (masked L2), before the
     expert refits on its residual. Cheap: no backbone, no expert; every tenth block of 256 rows is held out."""
     from services.policy.model.reach_prior import prior_loss
@@ -204,8 +222,9 @@ def fit_prior(model, cache: dict[str, torch.Tensor], steps: int, batch_size: int
     opt = torch.optim.AdamW(prior.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
 
-    def loss_of(idx: torch.Tensor) -> torch.Tensor:
-        return prior_loss(model.prior_of(cache["reach"][idx], cache["instruction"][idx].float()),
+    def loss_of(idx: torch.Tensor, noise: tuple[float, float] = (0.0, 0.0)) -> torch.Tensor:
+        reach = noisy_reach(cache["reach"][idx], model.config.act_point.reach_scale_m, *noise, gen)
+        return prior_loss(model.prior_of(reach, cache["instruction"][idx].float()),
                           cache["actions"][idx], cache["action_mask"][idx])
 
     t0, run = time.perf_counter(), []
@@ -213,7 +232,7 @@ def fit_prior(model, cache: dict[str, torch.Tensor], steps: int, batch_size: int
         pick = (torch.randint(0, len(tr), (batch_size,), generator=gen) if w is None
                 else torch.multinomial(w, batch_size, replacement=True, generator=gen))
         prior.train()
-        loss = loss_of(tr[pick])
+        loss = loss_of(tr[pick], reach_noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -286,8 +305,15 @@ def main() -> None:
                          "instruction to the chunk), fit it first, then refit the expert on the residual")
     ap.add_argument("--prior-steps", type=int, default=3000, help="steps of the reach prior's own fit (batch 256)")
     ap.add_argument("--prior-lr", type=float, default=1e-3)
+    ap.add_argument("--reach-noise", type=float, default=0.0,
+                    help="train the expert and the reach prior on reach vectors this many metres off (Gaussian std, "
+                         "per hand) on --reach-noise-p of the rows: robustness to the served point's error")
+    ap.add_argument("--reach-noise-p", type=float, default=0.5)
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.reach_noise < 0 or not 0.0 <= args.reach_noise_p <= 1.0:
+        raise SystemExit("--reach-noise must be >= 0 and --reach-noise-p in [0, 1]")
+    reach_noise = (args.reach_noise, args.reach_noise_p)
     torch.manual_seed(0)
     model, tf, cfg, asm = load_policy(args.checkpoint)
     if args.mask_proprio:
@@ -335,7 +361,7 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     if args.reach_prior:
         model.enable_reach_prior()
-        fit_prior(model, cache, args.prior_steps, 256, args.prior_lr, weights, gen)
+        fit_prior(model, cache, args.prior_steps, 256, args.prior_lr, weights, gen, reach_noise)
     expert = model.action_expert
     expert.train()
     opt = torch.optim.AdamW(expert.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=1e-4)
@@ -344,7 +370,7 @@ def main() -> None:
     for step in range(args.steps):
         idx = (torch.randint(0, N, (args.batch_size,), generator=gen) if weights is None
                else torch.multinomial(weights, args.batch_size, replacement=True, generator=gen))
-        loss = expert_loss(model, cache, layers, idx, gen)
+        loss = expert_loss(model, cache, layers, idx, gen, reach_noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
@@ -362,6 +388,7 @@ def main() -> None:
                           metadata={"expert_refit": {"from": args.checkpoint, "shards": args.shards, "steps": args.steps,
                                                      "batch_size": args.batch_size, "lr": args.lr, "frames": N,
                                                      "teacher": args.teacher, "stride": args.stride,
+                                                     "reach_noise": {"sigma_m": args.reach_noise, "p": args.reach_noise_p},
                                                      "task_weights": args.task_weights,
                                                      "mask_proprio": args.mask_proprio,
                                                      "reach_prior": ({"steps": args.prior_steps, "lr": args.prior_lr}

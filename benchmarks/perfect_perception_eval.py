@@ -11,8 +11,11 @@ The trials, seeds, stack and output files (``trials.jsonl``, ``results.json``, `
 ``egosteer eval``'s, so ``egosteer eval-compare`` reads them. One process; run one per task group
 to use several cores (each its own ``--out``).
 
+``--depth-offset M`` moves the true point M metres along its camera ray (negative: toward the camera),
+so the same trials measure how much depth error a grasp tolerates.
+
     MUJOCO_GL=egl OMP_NUM_THREADS=1 .venv/bin/python benchmarks/perfect_perception_eval.py --checkpoint CK \\
-        --tasks press_button,pick_up_object --trials 20 --out EV_CK_XYZ [--prior-only]
+        --tasks press_button,pick_up_object --trials 20 --out EV_CK_XYZ [--prior-only] [--depth-offset -0.02]
 """
 
 from __future__ import annotations
@@ -26,9 +29,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def install_true_xyz(model, ev) -> dict[str, int]:
+def install_true_xyz(model, ev, depth_offset_m: float = 0.0) -> dict[str, int]:
     """Every reach the policy builds at inference is of the simulator's true act point (head camera frame),
-    whether the point came from a locator (``_reach_at``) or the backbone's pointer (``reach_of``).
+    whether the point came from a locator (``_reach_at``) or the backbone's pointer (``reach_of``),
+    moved ``depth_offset_m`` along its ray (its depth changes by that much, its pixel not at all).
     Returns counts of the reaches given the true point and of those left as they were (no act point)."""
     import torch
 
@@ -40,6 +44,8 @@ def install_true_xyz(model, ev) -> dict[str, int]:
     def truth(uv: torch.Tensor) -> torch.Tensor | None:
         p = true_point_camera(ev.stack.sim)
         counts["true" if p is not None else "none"] += 1
+        if p is not None and depth_offset_m:
+            p = p * (p[2] + depth_offset_m) / p[2]
         return None if p is None else torch.tensor(p, dtype=torch.float32, device=uv.device).reshape(1, 3).expand(uv.shape[0], 3)
 
     def reach_at(uv, depth, batch, xyz=None):
@@ -63,6 +69,8 @@ def main() -> None:
     ap.add_argument("--noise-scale", type=float, default=0.0)
     ap.add_argument("--prior-only", action="store_true",
                     help="act_point.reach_prior checkpoints: the reach prior alone (no flow residual)")
+    ap.add_argument("--depth-offset", type=float, default=0.0,
+                    help="move the true point this many metres along its camera ray (negative: nearer the camera)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
 
@@ -83,13 +91,13 @@ def main() -> None:
             sys.exit("--prior-only needs a checkpoint with act_point.reach_prior")
         model.config.act_point.reach_prior_flow_scale = 0.0
         model.config.validate()
-    given = install_true_xyz(model, ev)
+    given = install_true_xyz(model, ev, a.depth_offset)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"checkpoint": a.checkpoint, "tasks": cfg.tasks, "trials": a.trials,
                                               "seed0": a.seed0, "image_size": [a.width, a.height],
                                               "noise_scale": a.noise_scale, "oracle_point": True, "oracle_xyz": True,
-                                              "prior_only": a.prior_only}, indent=1))
+                                              "prior_only": a.prior_only, "depth_offset_m": a.depth_offset}, indent=1))
     log = out / "trials.jsonl"
     log.write_text("")
     t0, n = time.perf_counter(), {"done": 0, "ok": 0}
