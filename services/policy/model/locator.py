@@ -16,6 +16,7 @@ sensed; its depth output is regressed as before. Why: the depth from colour alon
 new layouts (median at the true pixel), and 2 cm toward the camera costs the pick more than half its
 grasps (session 43). Adding the sensed depth to a learned offset instead was worse (the offset must
 undo the hand or the arm in front of the object, a quarter of the pick's first frames): 2.8 cm.
+Measured in closed loop it has not paid yet (27/120 against the colour-only locator's 33/120).
 """
 
 from __future__ import annotations
