@@ -14,8 +14,10 @@ and :class:`~services.policy.runtime.PolicyRuntime` prepare every request, and o
 What it reaches is the ceiling of cloning these demonstrations without vision; what the expert
 reaches with ``--oracle-xyz`` against it says how much the expert itself loses.
 
-Privileged at inference, on purpose: the true act point in the head camera (as ``--oracle-xyz``)
-and the instructed hand (which the instruction names). Nothing else of the simulator is read.
+Privileged at inference, on purpose: the true act point in the head camera (as ``--oracle-xyz``),
+the instructed hand (which the instruction names) and the task's index. Nothing else of the simulator
+is read. ``--point locator`` replaces the true point by the checkpoint's own locator's (its pixel and
+depth on the head image, with its track): the same MLP driven by vision, the hand and task still given.
 """
 
 from __future__ import annotations
@@ -151,17 +153,41 @@ def train(net: ChunkMLP, data: dict[str, torch.Tensor], f_all: torch.Tensor, arg
     return losses
 
 
+def located_xyz(model: Any, batch: dict[str, torch.Tensor], point_hint: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """((1, 3) camera-frame point, (1, 2) its normalised pixel) where the checkpoint's own locator puts
+    the act point on this request's head image, at the locator's depth, following its track (the
+    runtime's ``point_hint``): what the served expert's reach reads, from vision alone."""
+    from services.policy.model.reach import backproject
+
+    if model.locator is None:
+        raise SystemExit("--point locator needs a checkpoint with a locator (act_point.locator; benchmarks/locator_fit.py)")
+    instr = model.instruction_features(batch)
+    hint = None if point_hint is None else point_hint.to(model.device, torch.float32).reshape(-1, 2)
+    with torch.no_grad():
+        uv, depth, _ = model.located_point(batch, None, instr, hint)
+        xyz = backproject(uv, depth, batch["head_k"].to(model.device).float())
+    return xyz.float().cpu(), uv.float().cpu()
+
+
 def install(runtime: Any, net: ChunkMLP, ev_ref: dict[str, Any], tasks: list[str], scale_m: float, site: str,
-            state: bool = True, shape: bool = False) -> None:
-    """Replace the runtime model's ``sample_actions`` with the MLP on the true act point."""
+            state: bool = True, shape: bool = False, point_source: str = "true") -> None:
+    """Replace the runtime model's ``sample_actions`` with the MLP on the act point: the simulator's
+    true one (``point_source`` "true") or the checkpoint's locator's (``"locator"``)."""
     from services.evaluation.evaluate import true_point_camera
     from services.policy.model.policy import SampleOutput
 
-    def sample_actions(batch, *, prefix=None, delay=0, point=None, **_: Any) -> SampleOutput:
+    model = runtime.model
+
+    def sample_actions(batch, *, prefix=None, delay=0, point=None, point_hint=None, **_: Any) -> SampleOutput:
         t0 = time.perf_counter()
         sim = ev_ref["ev"].stack.sim
-        p = true_point_camera(sim)
-        xyz = torch.full((1, 3), float("nan")) if p is None else torch.tensor(p, dtype=torch.float32)[None]
+        uv = None
+        if point_source == "locator":
+            xyz, uv = located_xyz(model, batch, point_hint)
+        else:
+            p = true_point_camera(sim)
+            xyz = torch.full((1, 3), float("nan")) if p is None else torch.tensor(p, dtype=torch.float32)[None]
         hand = torch.tensor([instructed_hand(sim.instruction)])
         task = torch.tensor([tasks.index(sim.task.name)])
         f = features(batch["proprio"], batch["state_t"].float(), xyz, hand, task, len(tasks), scale_m, site, state, shape)
@@ -170,7 +196,7 @@ def install(runtime: Any, net: ChunkMLP, ev_ref: dict[str, Any], tasks: list[str
         if prefix is not None and delay:
             a[:, :delay] = prefix.to(a).reshape(1, -1, a.shape[-1])[:, :delay]
         dt = time.perf_counter() - t0
-        return SampleOutput(actions=a, delay=delay, timing_s={"backbone": 0.0, "denoise": dt}, point=None)
+        return SampleOutput(actions=a, delay=delay, timing_s={"backbone": 0.0, "denoise": dt}, point=uv)
 
     runtime.model.sample_actions = sample_actions
 
@@ -200,6 +226,8 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--save", default="", help="save the trained MLP (and its inputs' layout) here")
     ap.add_argument("--load", default="", help="skip training: load an MLP saved with --save")
+    ap.add_argument("--point", choices=("true", "locator"), default="true",
+                    help="the act point the MLP reads in closed loop: the simulator's (privileged) or the checkpoint's locator's")
     ap.add_argument("--trace", action="store_true", help="print where the palm is and what each chunk plans (handoff_probe's line)")
     ap.add_argument("--out", default="", help="write the per-trial results (JSON)")
     args = ap.parse_args()
@@ -237,7 +265,8 @@ def main() -> None:
     del model
     runtime = PolicyRuntime(args.checkpoint, device="cpu", max_frame_age_s=1.0, prefix_mode="rtc", noise_scale=0.0)
     ev_ref: dict[str, Any] = {}
-    install(runtime, net, ev_ref, tasks, ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state, args.hand_shape)
+    install(runtime, net, ev_ref, tasks, ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state, args.hand_shape,
+            args.point)
     ev = Evaluator(args.checkpoint, EvalConfig(tasks=tasks, trials=args.trials, seed0=args.seed0,
                                                image_size=(args.width, args.height)), runtime=runtime)
     ev_ref["ev"] = ev

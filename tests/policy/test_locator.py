@@ -208,3 +208,34 @@ def test_a_locator_needs_the_reach():
     cfg.act_point.locator_channels = (16, 20, 24)
     with pytest.raises(ValueError, match="multiple of 8"):
         cfg.validate()
+
+
+def test_the_lowdim_benchmark_reads_the_locators_point_where_the_expert_would():
+    """``benchmarks/lowdim_ceiling.py --point locator`` gives its MLP the locator's point at the
+    locator's depth, following the runtime's track hint: the same reach the action expert reads."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from lowdim_ceiling import located_xyz
+
+    from services.policy.model.reach import reach_features
+
+    cfg, tf, model = _model()
+    with pytest.raises(SystemExit, match="needs a checkpoint with a locator"):
+        located_xyz(model, {}, None)
+    model.enable_locator()
+    model.config.act_point.locator_track_px = 8.0
+    with torch.no_grad():
+        for p in model.locator.head.parameters():
+            p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(5)))
+    batch = tf.collate([tf(raw_sample(cfg, np.random.default_rng(2), training=False))])
+    ap, points = model.config.act_point, []
+    for hint in (None, torch.tensor([[0.4, 0.55]])):
+        xyz, uv = located_xyz(model, batch, hint)
+        want, depth, _ = model.located_point(batch, None, model.instruction_features(batch), hint)
+        assert torch.allclose(uv, want)
+        assert torch.allclose(reach_features(xyz, batch["state_t"], ap.reach_scale_m, ap.reach_site),
+                              model._reach_at(want, depth, batch), atol=1e-5)
+        points.append(uv)
+    assert not torch.allclose(*points), "the track hint moves the point (it reaches the locator)"
