@@ -242,6 +242,9 @@ def main() -> None:
     tasks = args.tasks.split(",")
     model, tf, cfg, asm = load_policy(args.checkpoint)
     ap_cfg, h = cfg.act_point, cfg.inputs.chunk_horizon
+    if args.point == "locator" and not ap_cfg.locator:  # before training, not as every trial's crash
+        raise SystemExit(f"--point locator needs a checkpoint with a locator; {args.checkpoint} has none "
+                         "(act_point.locator; benchmarks/locator_fit.py fits one)")
     shape_dim = hand_shape(torch.zeros(1, 1, 48)).shape[1] if args.hand_shape else 0
     in_dim = cfg.inputs.history_frames * 48 + 14 + 2 + len(tasks) + shape_dim
     net = ChunkMLP(in_dim, h, 48, args.hidden, args.layers, args.dropout)
