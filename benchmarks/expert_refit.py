@@ -169,13 +169,14 @@ def noisy_reach(feats: torch.Tensor, scale_m: float, sigma_m: float, p: float, g
     off (isotropic Gaussian, per row and hand) on a share ``p`` of the rows; rows without a head camera
     (all zero) stay zero. Why: the reach is taught on the labelled point, served on an estimate 1-2 cm
     off, and 2 cm toward the camera halves the picks (session 43)."""
+    from services.policy.model.reach import reach_metres, vector_features
+
     if sigma_m <= 0 or p <= 0:
         return feats
-    r = feats.view(-1, 2, 7)[..., 0:3] * scale_m
+    r = reach_metres(feats.float(), scale_m)
     hit = (torch.rand(feats.shape[0], 1, 1, generator=gen) < p) & (feats.abs().sum(1) > 0)[:, None, None]
     r = r + hit * sigma_m * torch.randn(r.shape, generator=gen)
-    n = r.norm(dim=-1, keepdim=True)
-    return torch.cat([r / scale_m, n / scale_m, r / n.clamp_min(1e-3)], dim=-1).flatten(1).to(feats.dtype)
+    return vector_features(r, scale_m).to(feats.dtype)
 
 
 def expert_loss(model, cache: dict[str, torch.Tensor], layers: list[int], idx: torch.Tensor,

@@ -74,10 +74,14 @@ def reach_vectors(point_cam: torch.Tensor, state_t: torch.Tensor, site: str = "w
 def reach_features(point_cam: torch.Tensor, state_t: torch.Tensor, scale_m: float, site: str = "wrist") -> torch.Tensor:
     """(B, 14) features of :func:`reach_vectors`: the vector and its length in units of ``scale_m``,
     and its direction (the part a constant-speed reach follows)."""
-    r = reach_vectors(point_cam, state_t, site)
+    return vector_features(reach_vectors(point_cam, state_t, site), scale_m)
+
+
+def vector_features(r: torch.Tensor, scale_m: float) -> torch.Tensor:
+    """(B, 14) the features of :func:`reach_features` from reach vectors ``r`` (B, 2, 3) in metres:
+    the one place their layout (per hand: vector, length, direction) is written."""
     n = r.norm(dim=-1, keepdim=True)
-    feats = torch.cat([r / scale_m, n / scale_m, r / n.clamp_min(1e-3)], dim=-1)  # (B, 2, 7)
-    return feats.flatten(1)
+    return torch.cat([r / scale_m, n / scale_m, r / n.clamp_min(1e-3)], dim=-1).flatten(1)  # (B, 2 x 7)
 
 
 def reach_directions(feats: torch.Tensor) -> torch.Tensor:
