@@ -39,6 +39,11 @@ class ObjectInfo:
     extra: dict[str, float | str | list[float]] = field(default_factory=dict)
 
 
+def half_height(size: Sequence[float]) -> float:
+    """An object's half height from its :attr:`ObjectInfo.size` (box, cylinder or sphere layout)."""
+    return float(size[2] if len(size) == 3 else (size[1] if len(size) == 2 else size[0]))
+
+
 class SceneBuilder:
     """Builds the MJCF of one episode: base scene + robot + the task's objects."""
 

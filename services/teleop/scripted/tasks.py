@@ -14,6 +14,7 @@ import numpy as np
 
 from services.simulator import robot_mjcf as rm
 from services.simulator.kinematics import grasp_heading, top_grasp_flange_pose, wrist_rotation, yaw_of
+from services.simulator.scene import half_height as scene_half_height
 from services.teleop.scripted.expert import CLOSED, OPEN, PINCH, POINT, PREGRASP, WRAP, Expert, Script, other
 from shared.geometry import axis_angle_to_matrix, make_transform, quat_to_matrix
 
@@ -309,8 +310,7 @@ def release(ex: Expert, side: str, lift: float) -> Script:
 
 
 def half_height(ex: Expert, name: str) -> float:
-    size = ex.obj(name)["size"]
-    return float(size[2] if len(size) == 3 else (size[1] if len(size) == 2 else size[0]))
+    return scene_half_height(ex.obj(name)["size"])
 
 
 def is_ball(ex: Expert, name: str) -> bool:
