@@ -36,14 +36,51 @@ def contact_point(goal: dict[str, Any]) -> Any:
 
 def act_point(task: Any, world: Any) -> np.ndarray | None:
     """World point where the named hand should act now: the goal's contact point (handle, button, lid edge)
-    or the target's centre; None for tasks without a single target. The same choice as the first
-    question of :func:`scene_questions`, read from the live task so a recorder can log it every frame.
+    or the target's centre; None for tasks without a single target. Once a placing task's target is
+    carried (held by a hand and lifted :data:`CARRY_LIFT` off its start), it is where the target should
+    go (:func:`drop_point`): the target is in the hand by then, the receptacle is what the hand reaches
+    for next. The first question of :func:`scene_questions` is this point on a reset scene, read from
+    the live task so a recorder can log it every frame.
     """
-    contact = contact_point(task.goal(world) or {})
+    goal = task.goal(world) or {}
+    contact = contact_point(goal)
     if contact is not None:
         return np.asarray(contact, dtype=np.float64)
     target = task.roles().get("target")
-    return world.pos(target) if isinstance(target, str) else None
+    if not isinstance(target, str):
+        return None
+    p = np.asarray(world.pos(target), dtype=np.float64)
+    drop = drop_point(task, goal, target)
+    if drop is not None and carried(task, world, target, p):
+        return drop
+    return p
+
+
+#: lifted this far (metres) above its start and held, a placing task's target is being carried
+CARRY_LIFT = 0.03
+#: a container's drop point: the target's bottom this far above the rim (the scripted operator's release)
+DROP_CLEARANCE = 0.015
+
+
+def carried(task: Any, world: Any, target: str, p: np.ndarray) -> bool:
+    """Whether the target is held by a hand and lifted :data:`CARRY_LIFT` above where it started."""
+    start = getattr(task, "initial", {}).get(target)
+    return start is not None and float(p[2] - start[2]) > CARRY_LIFT and bool(world.hands_touching(target))
+
+
+def drop_point(task: Any, goal: dict[str, Any], target: str) -> np.ndarray | None:
+    """Where a placing task's target should go, or None (not a placing task): over a container's opening
+    with its bottom :data:`DROP_CLEARANCE` above the rim (``rim_z``), else the goal's centre (a plate's,
+    a stacking base's top)."""
+    if "center" not in goal or not ({"receptacle", "base"} & set(task.roles())):
+        return None
+    c = np.asarray(goal["center"], dtype=np.float64).copy()
+    if "rim_z" in goal:
+        from services.simulator.scene import half_height
+
+        info = getattr(task, "objects", {}).get(target)
+        c[2] = float(goal["rim_z"]) + (half_height(info.size) if info is not None and info.size else 0.0) + DROP_CLEARANCE
+    return c
 
 
 def project(p_world: Sequence[float], K: np.ndarray, T_c_w: np.ndarray, width: int, height: int,

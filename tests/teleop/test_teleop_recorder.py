@@ -146,3 +146,30 @@ def test_exports_a_lerobot_v3_dataset(recorded, tmp_path):
     err = np.abs(frames[int(round(k))].astype(int) - eps[1].episode.rgb[0].astype(int)).mean()
     assert err < 12
     assert info["total_tasks"] >= 1
+
+
+def test_a_carried_object_s_act_point_is_where_it_goes():
+    """Ball in bucket: the ball's centre until it is carried, then the drop point over the bucket's
+    opening (what the hand reaches for next), then the ball again once it is let go inside."""
+    from services.simulator.core import Simulator
+    from services.simulator.grounding import DROP_CLEARANCE
+    from services.simulator.scene import half_height
+
+    st = RobotStack(image_size=(64, 48))
+    rec = EpisodeRecorder()
+    r = st.run_episode("ball_in_bucket", 1, recorder=rec)
+    assert r.success, r.reason
+    ap = r.episode.act_point
+    with Simulator(image_size=None) as sim:
+        sim.reset("ball_in_bucket", 1)
+        p = sim.privileged()
+        ball, goal = p["roles"]["target"], p["goal"]
+        start = np.asarray(p["objects"][ball]["pos"])
+        drop = np.array([*goal["center"][:2], goal["rim_z"] + half_height(p["objects"][ball]["size"]) + DROP_CLEARANCE])
+    assert np.allclose(ap[0], start, atol=1e-3), "on the table: the ball"
+    at_drop = np.linalg.norm(ap - drop, axis=1) < 0.005  # the bucket is not moved by a clean demonstration
+    assert at_drop.sum() > 15, "carried for at least half a second: the drop point"
+    first, last = np.flatnonzero(at_drop)[[0, -1]]
+    assert np.all(at_drop[first:last + 1]), "one carry, no flicker"
+    assert 0 < first and last < len(ap) - 1
+    assert ap[-1][2] < goal["rim_z"], "let go: the ball again, inside the bucket"
