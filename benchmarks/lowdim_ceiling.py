@@ -220,6 +220,7 @@ def main() -> None:
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--feature-noise", type=float, default=0.0, help="Gaussian noise added to every input feature in training")
     ap.add_argument("--val-every", type=int, default=10, help="hold out every n-th episode (0: none)")
+    ap.add_argument("--eval-tasks", default="", help="evaluate only these of --tasks (default: all; the MLP's task index stays --tasks')")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seed0", type=int, default=10000)
     ap.add_argument("--width", type=int, default=128)
@@ -270,7 +271,10 @@ def main() -> None:
     ev_ref: dict[str, Any] = {}
     install(runtime, net, ev_ref, tasks, ap_cfg.reach_scale_m, ap_cfg.reach_site, not args.no_state, args.hand_shape,
             args.point)
-    ev = Evaluator(args.checkpoint, EvalConfig(tasks=tasks, trials=args.trials, seed0=args.seed0,
+    eval_tasks = args.eval_tasks.split(",") if args.eval_tasks else tasks
+    if set(eval_tasks) - set(tasks):
+        raise SystemExit(f"--eval-tasks {sorted(set(eval_tasks) - set(tasks))} not in --tasks")
+    ev = Evaluator(args.checkpoint, EvalConfig(tasks=eval_tasks, trials=args.trials, seed0=args.seed0,
                                                image_size=(args.width, args.height)), runtime=runtime)
     ev_ref["ev"] = ev
     if args.trace:
@@ -293,7 +297,7 @@ def main() -> None:
 
     trials, _ = ev.run(progress)
     summary = summarize(trials)
-    for task in tasks:
+    for task in eval_tasks:
         ok = [t.success for t in trials if t.task == task]
         print(f"{task}: {sum(ok)}/{len(ok)}")
     if args.out:
