@@ -36,30 +36,63 @@ def contact_point(goal: dict[str, Any]) -> Any:
 
 def act_point(task: Any, world: Any) -> np.ndarray | None:
     """World point where the named hand should act now: the goal's contact point (handle, button, lid edge)
-    or the target's centre; None for tasks without a single target. Once a placing task's target is
-    carried (held by a hand and lifted :data:`CARRY_LIFT` off its start), it is where the target should
-    go (:func:`drop_point`): the target is in the hand by then, the receptacle is what the hand reaches
-    for next. The first question of :func:`scene_questions` is this point on a reset scene, read from
-    the live task so a recorder can log it every frame.
+    or the target's centre; None for tasks without a single target. Once the target is in the hands and
+    on its way, it is where the target should go (:func:`destination`): the hand holds it by then, and
+    the reach toward the destination is what tells the rest of the motion (how far to carry, pull or
+    lift) from its start. The first question of :func:`scene_questions` is this point on a reset scene,
+    read from the live task so a recorder can log it every frame.
     """
     goal = task.goal(world) or {}
+    target = task.roles().get("target")
+    dest = destination(task, world, goal, target) if isinstance(target, str) else None
+    if dest is not None:
+        return dest
     contact = contact_point(goal)
     if contact is not None:
         return np.asarray(contact, dtype=np.float64)
-    target = task.roles().get("target")
-    if not isinstance(target, str):
-        return None
-    p = np.asarray(world.pos(target), dtype=np.float64)
-    drop = drop_point(task, goal, target)
-    if drop is not None and carried(task, world, target, p):
-        return drop
-    return p
+    return np.asarray(world.pos(target), dtype=np.float64) if isinstance(target, str) else None
 
 
 #: lifted this far (metres) above its start and held, a placing task's target is being carried
 CARRY_LIFT = 0.03
 #: a container's drop point: the target's bottom this far above the rim (the scripted operator's release)
 DROP_CLEARANCE = 0.015
+#: pulled this far (metres) open by a hand on it, a drawer is being pulled; lifted this far with both
+#: hands on it, a box is being lifted (a press on the bar pushes a drawer in by 1-3 mm)
+STARTED = 0.005
+#: a drawer's pull ends this far (metres) past the opening its task needs
+PULL_MARGIN = 0.03
+#: a lift with both hands ends this far (metres) above the height its task needs
+LIFT_MARGIN = 0.03
+
+
+def destination(task: Any, world: Any, goal: dict[str, Any], target: str) -> np.ndarray | None:
+    """Where the held target should go, once it is held and on its way; None before (and for tasks
+    whose target goes nowhere: a button, a lid closed about its hinge).
+
+    - a placing task's carried target (:func:`carried`): its :func:`drop_point`;
+    - a drawer pulled :data:`STARTED` open by a hand on it: where its handle is at the needed
+      opening plus :data:`PULL_MARGIN`;
+    - a box lifted :data:`STARTED` with both hands on it: its start raised to the needed height plus
+      :data:`LIFT_MARGIN`.
+    Each is a fixed world point, so the reach toward it shrinks as the motion goes on.
+    """
+    if "pull_dir" in goal and "handle_pos" in goal and "opening" in goal:
+        opening = float(goal["opening"])
+        if opening <= STARTED or not world.hands_touching(target):
+            return None
+        pull = np.asarray(goal["pull_dir"], dtype=np.float64)
+        left = float(goal["open_at_least"]) + PULL_MARGIN - opening
+        return np.asarray(goal["handle_pos"], dtype=np.float64) + pull / np.linalg.norm(pull) * left
+    if "held_height" in goal and "start_pos" in goal and getattr(task, "hand", None) == "both":
+        start = np.asarray(goal["start_pos"], dtype=np.float64)
+        if float(world.pos(target)[2] - start[2]) <= STARTED or world.hands_touching(target) != {"left", "right"}:
+            return None
+        return start + [0.0, 0.0, float(goal["held_height"]) + LIFT_MARGIN]
+    drop = drop_point(task, goal, target)
+    if drop is not None and carried(task, world, target, np.asarray(world.pos(target), dtype=np.float64)):
+        return drop
+    return None
 
 
 def carried(task: Any, world: Any, target: str, p: np.ndarray) -> bool:

@@ -173,3 +173,32 @@ def test_a_carried_object_s_act_point_is_where_it_goes():
     assert np.all(at_drop[first:last + 1]), "one carry, no flicker"
     assert 0 < first and last < len(ap) - 1
     assert ap[-1][2] < goal["rim_z"], "let go: the ball again, inside the bucket"
+
+
+@pytest.mark.parametrize("task", ["open_drawer", "lift_box"])
+def test_a_pulled_drawer_s_or_a_lifted_box_s_act_point_is_where_it_goes(task):
+    """The handle (the box's centre) until the hand on it has the drawer moving (both hands the box),
+    then one fixed point: the handle at the needed opening plus a margin (the box's start raised to the
+    needed height plus a margin), so the reach toward it says how much of the motion is left."""
+    from services.simulator.core import Simulator
+    from services.simulator.grounding import LIFT_MARGIN, PULL_MARGIN
+
+    st = RobotStack(image_size=(64, 48))
+    r = st.run_episode(task, 1, recorder=EpisodeRecorder())
+    assert r.success, r.reason
+    ap = r.episode.act_point
+    with Simulator(image_size=None) as sim:
+        sim.reset(task, 1)
+        g = sim.privileged()["goal"]
+    if task == "open_drawer":
+        start = np.asarray(g["handle_pos"])
+        dest = start + np.asarray(g["pull_dir"]) / np.linalg.norm(g["pull_dir"]) * (g["open_at_least"] + PULL_MARGIN)
+    else:
+        start = np.asarray(g["start_pos"])
+        dest = start + [0.0, 0.0, g["held_height"] + LIFT_MARGIN]
+    assert np.allclose(ap[0], start, atol=1e-3), "at rest: the handle, the box's centre"
+    at_dest = np.linalg.norm(ap - dest, axis=1) < 0.005  # the cabinet and the box's start stay put
+    first = int(np.flatnonzero(at_dest)[0])
+    assert first > 0 and at_dest[first:].all(), "one switch, no flicker, until the success ends the episode"
+    assert at_dest.sum() >= 5 and np.linalg.norm(ap[first - 1] - start) < 0.012, \
+        "switched once the motion had started (the handle 5 mm out, the box 5 mm up)"
