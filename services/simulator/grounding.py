@@ -57,8 +57,7 @@ def act_point(task: Any, world: Any) -> np.ndarray | None:
 CARRY_LIFT = 0.03
 #: a container's drop point: the target's bottom this far above the rim (the scripted operator's release)
 DROP_CLEARANCE = 0.015
-#: pulled this far (metres) open by a hand on it, a drawer is being pulled; lifted this far with both
-#: hands on it, a box is being lifted (a press on the bar pushes a drawer in by 1-3 mm)
+#: lifted this far (metres) with both hands on it, a box is being lifted
 STARTED = 0.005
 #: a drawer's pull ends this far (metres) past the opening its task needs
 PULL_MARGIN = 0.03
@@ -71,18 +70,18 @@ def destination(task: Any, world: Any, goal: dict[str, Any], target: str) -> np.
     whose target goes nowhere: a button, a lid closed about its hinge).
 
     - a placing task's carried target (:func:`carried`): its :func:`drop_point`;
-    - a drawer pulled :data:`STARTED` open by a hand on it: where its handle is at the needed
-      opening plus :data:`PULL_MARGIN`;
+    - a drawer with a hand on it: where its handle is at the needed opening plus :data:`PULL_MARGIN`
+      (from the touch on, not once it moves: the press on the bar that starts the pull moves nothing,
+      and a policy that reads the handle there cannot tell pressing from pulling);
     - a box lifted :data:`STARTED` with both hands on it: its start raised to the needed height plus
       :data:`LIFT_MARGIN`.
     Each is a fixed world point, so the reach toward it shrinks as the motion goes on.
     """
     if "pull_dir" in goal and "handle_pos" in goal and "opening" in goal:
-        opening = float(goal["opening"])
-        if opening <= STARTED or not world.hands_touching(target):
+        if not world.hands_touching(target):
             return None
         pull = np.asarray(goal["pull_dir"], dtype=np.float64)
-        left = float(goal["open_at_least"]) + PULL_MARGIN - opening
+        left = float(goal["open_at_least"]) + PULL_MARGIN - float(goal["opening"])
         return np.asarray(goal["handle_pos"], dtype=np.float64) + pull / np.linalg.norm(pull) * left
     if "held_height" in goal and "start_pos" in goal and getattr(task, "hand", None) == "both":
         start = np.asarray(goal["start_pos"], dtype=np.float64)

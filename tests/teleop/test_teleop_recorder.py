@@ -177,8 +177,8 @@ def test_a_carried_object_s_act_point_is_where_it_goes():
 
 @pytest.mark.parametrize("task", ["open_drawer", "lift_box"])
 def test_a_pulled_drawer_s_or_a_lifted_box_s_act_point_is_where_it_goes(task):
-    """The handle (the box's centre) until the hand on it has the drawer moving (both hands the box),
-    then one fixed point: the handle at the needed opening plus a margin (the box's start raised to the
+    """The handle (the box's centre) until a hand is on the drawer (the box is lifted 5 mm by both
+    hands on it), then one fixed point: the handle at the needed opening plus a margin (the box's start raised to the
     needed height plus a margin), so the reach toward it says how much of the motion is left."""
     from services.simulator.core import Simulator
     from services.simulator.grounding import LIFT_MARGIN, PULL_MARGIN
@@ -201,4 +201,4 @@ def test_a_pulled_drawer_s_or_a_lifted_box_s_act_point_is_where_it_goes(task):
     first = int(np.flatnonzero(at_dest)[0])
     assert first > 0 and at_dest[first:].all(), "one switch, no flicker, until the success ends the episode"
     assert at_dest.sum() >= 5 and np.linalg.norm(ap[first - 1] - start) < 0.012, \
-        "switched once the motion had started (the handle 5 mm out, the box 5 mm up)"
+        "switched at the touch (the handle not yet moved), the box once 5 mm up"
