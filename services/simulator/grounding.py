@@ -58,7 +58,7 @@ CARRY_LIFT = 0.03
 #: a container's drop point: the target's bottom this far above the rim (the scripted operator's release)
 DROP_CLEARANCE = 0.015
 #: lifted this far (metres) with both hands on it, a box is being lifted
-STARTED = 0.005
+LIFT_STARTED = 0.005
 #: a drawer's pull ends this far (metres) past the opening its task needs
 PULL_MARGIN = 0.03
 #: a lift with both hands ends this far (metres) above the height its task needs
@@ -73,11 +73,11 @@ def destination(task: Any, world: Any, goal: dict[str, Any], target: str) -> np.
     - a drawer with a hand on it: where its handle is at the needed opening plus :data:`PULL_MARGIN`
       (from the touch on, not once it moves: the press on the bar that starts the pull moves nothing,
       and a policy that reads the handle there cannot tell pressing from pulling);
-    - a box lifted :data:`STARTED` with both hands on it: its start raised to the needed height plus
+    - a box lifted :data:`LIFT_STARTED` with both hands on it: its start raised to the needed height plus
       :data:`LIFT_MARGIN`.
     Each is a fixed world point, so the reach toward it shrinks as the motion goes on.
     """
-    if "pull_dir" in goal and "handle_pos" in goal and "opening" in goal:
+    if {"pull_dir", "handle_pos", "opening", "open_at_least"} <= set(goal):
         if not world.hands_touching(target):
             return None
         pull = np.asarray(goal["pull_dir"], dtype=np.float64)
@@ -85,7 +85,7 @@ def destination(task: Any, world: Any, goal: dict[str, Any], target: str) -> np.
         return np.asarray(goal["handle_pos"], dtype=np.float64) + pull / np.linalg.norm(pull) * left
     if "held_height" in goal and "start_pos" in goal and getattr(task, "hand", None) == "both":
         start = np.asarray(goal["start_pos"], dtype=np.float64)
-        if float(world.pos(target)[2] - start[2]) <= STARTED or world.hands_touching(target) != {"left", "right"}:
+        if float(world.pos(target)[2] - start[2]) <= LIFT_STARTED or world.hands_touching(target) != {"left", "right"}:
             return None
         return start + [0.0, 0.0, float(goal["held_height"]) + LIFT_MARGIN]
     drop = drop_point(task, goal, target)
