@@ -178,8 +178,8 @@ def test_a_carried_object_s_act_point_is_where_it_goes():
 @pytest.mark.parametrize("task", ["open_drawer", "lift_box"])
 def test_a_pulled_drawer_s_or_a_lifted_box_s_act_point_is_where_it_goes(task):
     """The handle (the box's centre) until a hand is on the drawer (the box is lifted 5 mm by both
-    hands on it), then one fixed point: the handle at the needed opening plus a margin (the box's start raised to the
-    needed height plus a margin), so the reach toward it says how much of the motion is left."""
+    hands on it), then one fixed point: the handle at the needed opening plus a margin (the box's
+    start raised to the needed height plus a margin), so the reach toward it says how much is left."""
     from services.simulator.core import Simulator
     from services.simulator.grounding import LIFT_MARGIN, PULL_MARGIN
 
