@@ -89,15 +89,16 @@ def destination(task: Any, world: Any, goal: dict[str, Any], target: str) -> np.
             return None
         return start + [0.0, 0.0, float(goal["held_height"]) + LIFT_MARGIN]
     drop = drop_point(task, goal, target)
-    if drop is not None and carried(task, world, target, np.asarray(world.pos(target), dtype=np.float64)):
+    if drop is not None and carried(task, world, target):
         return drop
     return None
 
 
-def carried(task: Any, world: Any, target: str, p: np.ndarray) -> bool:
+def carried(task: Any, world: Any, target: str) -> bool:
     """Whether the target is held by a hand and lifted :data:`CARRY_LIFT` above where it started."""
     start = getattr(task, "initial", {}).get(target)
-    return start is not None and float(p[2] - start[2]) > CARRY_LIFT and bool(world.hands_touching(target))
+    return (start is not None and float(world.pos(target)[2] - start[2]) > CARRY_LIFT
+            and bool(world.hands_touching(target)))
 
 
 def drop_point(task: Any, goal: dict[str, Any], target: str) -> np.ndarray | None:
